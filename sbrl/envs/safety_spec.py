@@ -1,0 +1,130 @@
+"""The known spaces of a safe-control task: the one object every loss and evaluator reads.
+
+The paper assumes the dynamics are unknown but the initial set S0, the unsafe set Su, the state
+space S and the reward r(s, a) are known. :class:`SafetySpec` holds exactly these, batched, so that
+the barrier loss, the model env and the evaluator never hard-code a system. The four benchmark
+systems build one each (``env.safety_spec``); a user writes one for an environment of their own from
+the sets in :mod:`sbrl.envs.sets`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import nn
+
+from sbrl._validation import check_last_dim, check_positive_int
+from sbrl.envs.sets import StateSet
+
+RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+class NormReward(nn.Module):
+    """The reward ``r(s, a) = -||s[dims]||_2`` (drive the chosen coordinates to the origin).
+
+    Example:
+        >>> NormReward(dims=(0, 1))(torch.tensor([[3.0, 4.0, 9.0]]), torch.zeros(1, 1))
+        tensor([-5.])
+    """
+
+    def __init__(self, dims: Sequence[int]):
+        super().__init__()
+        self.dims = tuple(int(d) for d in dims)
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return -state[..., list(self.dims)].norm(dim=-1)
+
+
+class SafetySpec(nn.Module):
+    """Initial set S0, unsafe set Su, state space S and known reward r(s, a) of one task.
+
+    Contract: every method is batched over leading dims; states have shape ``(*batch, state_dim)``;
+    masks, margins and rewards have shape ``(*batch,)``; samplers return ``(n, state_dim)``.
+    ``unsafe_margin`` is signed and 1-Lipschitz in the constrained coordinates: ``>= 0`` exactly on
+    Su (``is_unsafe(s) == (unsafe_margin(s) >= 0)``), negative outside.
+
+    Args:
+        state_dim (int): size of the state.
+        initial_set (StateSet): S0, on all coordinates (a ``Product`` of sets).
+        unsafe_set (StateSet): Su; coordinates it does not constrain are free.
+        state_space (StateSet): S, on all coordinates; used to sample barrier-training states and
+            the free coordinates of Su samples.
+        reward (callable): ``reward(state, action) -> (*batch,)``, the known reward.
+
+    Example:
+        >>> from sbrl.envs.sets import Ball, Box
+        >>> spec = SafetySpec(
+        ...     state_dim=2,
+        ...     initial_set=Ball([-2.0, 0.0], 0.1),
+        ...     unsafe_set=Box([-1.0, 1.2], [0.0, 1.7]),
+        ...     state_space=Box([-3.0, -3.0], [3.0, 3.0]),
+        ...     reward=NormReward(dims=(0, 1)),
+        ... )
+        >>> g = torch.Generator().manual_seed(0)
+        >>> bool(spec.is_unsafe(spec.sample_unsafe(64, g)).all())
+        True
+        >>> spec.unsafe_margin(torch.tensor([[-0.5, 1.45], [-0.5, 0.2]]))
+        tensor([ 0.2500, -1.0000])
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        initial_set: StateSet,
+        unsafe_set: StateSet,
+        state_space: StateSet,
+        reward: RewardFn,
+    ):
+        super().__init__()
+        self.state_dim = check_positive_int("state_dim", state_dim)
+        for name, value in (("initial_set", initial_set), ("unsafe_set", unsafe_set), ("state_space", state_space)):
+            if not isinstance(value, StateSet):
+                raise TypeError(f"{name} must be a sbrl.envs.sets.StateSet, got {type(value).__name__}.")
+        if sorted(initial_set.dims) != list(range(state_dim)):
+            raise ValueError(f"initial_set must constrain every coordinate 0..{state_dim - 1}, got {initial_set.dims}.")
+        if sorted(state_space.dims) != list(range(state_dim)):
+            raise ValueError(f"state_space must cover every coordinate 0..{state_dim - 1}, got {state_space.dims}.")
+        self.initial_set = initial_set
+        self.unsafe_set = unsafe_set
+        self.state_space = state_space
+        self.reward_fn = reward
+
+    def _check(self, states: torch.Tensor) -> None:
+        check_last_dim("state", states, self.state_dim)
+
+    def sample_initial(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``n`` states drawn from S0 (uniform in its volume)."""
+        return self.initial_set.sample(n, generator)
+
+    def sample_state_space(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``n`` states drawn uniformly from S."""
+        return self.state_space.sample(n, generator)
+
+    def sample_unsafe(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``n`` states drawn from Su: constrained coordinates uniform in Su, the others from S."""
+        fill = self.sample_state_space(n, generator)
+        sets = getattr(self.unsafe_set, "members", None)
+        if sets is None:
+            fill[:, list(self.unsafe_set.dims)] = self.unsafe_set.sample(n, generator)
+            return fill
+        return self.unsafe_set.sample(n, generator, fill=fill)
+
+    def in_initial(self, states: torch.Tensor) -> torch.Tensor:
+        """Boolean mask: which states lie in S0."""
+        self._check(states)
+        return self.initial_set.contains(states)
+
+    def unsafe_margin(self, states: torch.Tensor) -> torch.Tensor:
+        """Signed margin to Su: ``>= 0`` inside, ``< 0`` outside, 1-Lipschitz."""
+        self._check(states)
+        return self.unsafe_set.margin(states)
+
+    def is_unsafe(self, states: torch.Tensor) -> torch.Tensor:
+        """Boolean mask: which states lie in Su."""
+        return self.unsafe_margin(states) >= 0
+
+    def reward(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The known reward r(s, a), shape ``(*batch,)``."""
+        self._check(states)
+        return self.reward_fn(states, actions)

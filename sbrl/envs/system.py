@@ -1,0 +1,155 @@
+"""The physics of a benchmark system, independent of any environment interface.
+
+A :class:`ControlSystem` is a controlled SDE with known structure,
+
+    ds = f(s, a) dt + diag(sigma) dW,
+
+stepped by Euler–Maruyama with the action held over one control interval ``dt`` (zero-order hold),
+split into ``substeps``. Noise enters either at every substep (a true SDE, ``noise_per_substep=True``)
+or once per control step after the deterministic substeps (``s += sigma * sqrt(dt) * N(0, I)``).
+``project`` then maps the state back onto its manifold (unit quaternions).
+
+The TorchRL env (:class:`~sbrl.envs.SafeControlEnv`) and the Gymnasium env
+(:class:`~sbrl.envs.gym_env.SafeControlGymEnv`) both call :meth:`ControlSystem.step`, so each
+physics exists once. :meth:`ControlSystem.dynamics` is public so that tests and learned components
+can use the time derivative without stepping an env.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from sbrl._validation import check_finite, check_last_dim, check_positive_float, check_positive_int
+from sbrl.envs.safety_spec import SafetySpec
+
+
+class ControlSystem(nn.Module):
+    """A batched, pure-torch controlled SDE with its safety spec. Subclasses define ``dynamics``.
+
+    Args:
+        state_dim (int): size of the state.
+        action_low, action_high (sequence of float): the action bounds; actions outside them are
+            clipped by :meth:`clip_action` (both env interfaces clip, they never reject).
+        dt (float): control interval in seconds.
+        substeps (int): Euler substeps per control interval.
+        horizon (int): episode length T in control steps.
+        noise_std (sequence of float): diffusion coefficient sigma per coordinate (noise std per
+            square-root second); zero where no noise enters.
+        noise_per_substep (bool): add noise at every substep (``True``) or once per control step.
+        safety_spec (SafetySpec): the known sets and reward.
+        state_names (sequence of str): a name per coordinate, for plots and docs.
+    """
+
+    name: str = "system"
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_low: Sequence[float],
+        action_high: Sequence[float],
+        dt: float,
+        substeps: int,
+        horizon: int,
+        noise_std: Sequence[float],
+        noise_per_substep: bool,
+        safety_spec: SafetySpec,
+        state_names: Sequence[str],
+    ):
+        super().__init__()
+        self.state_dim = check_positive_int("state_dim", state_dim)
+        self.dt = check_positive_float("dt", dt)
+        self.substeps = check_positive_int("substeps", substeps)
+        self.horizon = check_positive_int("horizon", horizon)
+        low = torch.as_tensor(action_low, dtype=torch.float32).reshape(-1)
+        high = torch.as_tensor(action_high, dtype=torch.float32).reshape(-1)
+        if low.shape != high.shape or not bool((low < high).all()):
+            raise ValueError(f"action bounds need low < high, got low={low.tolist()}, high={high.tolist()}.")
+        self.action_dim = low.numel()
+        sigma = torch.as_tensor(noise_std, dtype=torch.float32).reshape(-1)
+        if sigma.numel() != state_dim or not bool((sigma >= 0).all()):
+            raise ValueError(f"noise_std must hold {state_dim} non-negative values, got {sigma.tolist()}.")
+        if len(state_names) != state_dim:
+            raise ValueError(f"state_names must name {state_dim} coordinates, got {list(state_names)}.")
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        self.register_buffer("noise_std", sigma)
+        self.noise_per_substep = bool(noise_per_substep)
+        self.safety_spec = safety_spec
+        self.state_names = tuple(state_names)
+
+    # -- physics ---------------------------------------------------------------------------------
+    def dynamics(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:  # pragma: no cover
+        """Time derivative ``f(s, a)`` of the deterministic part, shape ``(*batch, state_dim)``."""
+        raise NotImplementedError
+
+    def project(self, state: torch.Tensor) -> torch.Tensor:
+        """Map a state back onto its manifold after a step (identity unless overridden)."""
+        return state
+
+    @property
+    def step_noise_std(self) -> torch.Tensor:
+        """Std of the noise one control step adds to each coordinate: ``sigma * sqrt(dt)``."""
+        return self.noise_std * math.sqrt(self.dt)
+
+    @property
+    def noisy_dims(self) -> tuple[int, ...]:
+        """Coordinates where noise enters."""
+        return tuple(int(i) for i in (self.noise_std > 0).nonzero().flatten())
+
+    def clip_action(self, action: torch.Tensor) -> torch.Tensor:
+        """Clip an action to ``[action_low, action_high]``."""
+        return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
+
+    def check_inputs(self, state: torch.Tensor, action: torch.Tensor) -> None:
+        """Raise ``ValueError`` on a wrong shape or a NaN/inf in ``state`` or ``action``."""
+        check_last_dim("state", state, self.state_dim)
+        check_last_dim("action", action, self.action_dim)
+        if state.shape[:-1] != action.shape[:-1]:
+            raise ValueError(
+                f"state batch shape {tuple(state.shape[:-1])} differs from action batch shape "
+                f"{tuple(action.shape[:-1])}; give one action per state."
+            )
+        check_finite("state", state)
+        check_finite("action", action)
+
+    def step(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        generator: torch.Generator | None = None,
+        noise: bool = True,
+    ) -> torch.Tensor:
+        """One control step from ``state`` under ``action`` (clipped to the bounds), batched.
+
+        Args:
+            state: ``(*batch, state_dim)``.
+            action: ``(*batch, action_dim)``.
+            generator: the source of the noise (``None``: torch's global generator).
+            noise: ``False`` gives the deterministic (noise-free) step.
+        """
+        self.check_inputs(state, action)
+        action = self.clip_action(action)
+        h = self.dt / self.substeps
+        s = state
+        noisy = noise and bool(self.noise_std.any())
+        for _ in range(self.substeps):
+            s = s + h * self.dynamics(s, action)
+            if noisy and self.noise_per_substep:
+                s = s + self._noise(s, h, generator)
+        if noisy and not self.noise_per_substep:
+            s = s + self._noise(s, self.dt, generator)
+        return self.project(s)
+
+    def _noise(self, like: torch.Tensor, duration: float, generator) -> torch.Tensor:
+        z = torch.randn(like.shape, generator=generator, device=like.device, dtype=like.dtype)
+        return z * (self.noise_std * math.sqrt(duration))
+
+    def extra_repr(self) -> str:
+        return (
+            f"state_dim={self.state_dim}, action_dim={self.action_dim}, dt={self.dt}, "
+            f"substeps={self.substeps}, horizon={self.horizon}"
+        )

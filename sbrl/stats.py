@@ -1,0 +1,60 @@
+"""Small statistics helpers for reporting safe rates."""
+
+from __future__ import annotations
+
+import math
+
+
+def _binom_cdf(k: int, n: int, p: float) -> float:
+    if k < 0:
+        return 0.0
+    if k >= n:
+        return 1.0
+    if p <= 0.0:
+        return 1.0
+    if p >= 1.0:
+        return 0.0
+    log_p, log_q = math.log(p), math.log1p(-p)
+    terms = [
+        math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) + i * log_p + (n - i) * log_q
+        for i in range(k + 1)
+    ]
+    top = max(terms)
+    return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
+
+
+def _bisect(fn, target: float, increasing: bool) -> float:
+    lo, hi = 0.0, 1.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if (fn(mid) < target) == increasing:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper–Pearson) two-sided confidence interval of a binomial proportion.
+
+    Example:
+        >>> low, high = clopper_pearson(500, 500)
+        >>> round(low, 4), high
+        (0.9926, 1.0)
+        >>> [round(x, 4) for x in clopper_pearson(5, 10)]
+        [0.1871, 0.8129]
+    """
+    if not (isinstance(trials, int) and trials > 0 and isinstance(successes, int) and 0 <= successes <= trials):
+        raise ValueError(
+            f"clopper_pearson needs integers 0 <= successes <= trials and trials > 0, got "
+            f"successes={successes!r}, trials={trials!r}."
+        )
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence={confidence!r} must lie in (0, 1), e.g. 0.95.")
+    alpha = 1.0 - confidence
+    k, n = successes, trials
+    # lower: P(X >= k | p) = alpha/2, i.e. 1 - cdf(k - 1) increasing in p.
+    low = 0.0 if k == 0 else _bisect(lambda p: 1.0 - _binom_cdf(k - 1, n, p), alpha / 2, increasing=True)
+    # upper: cdf(k | p) = alpha/2, decreasing in p.
+    high = 1.0 if k == n else _bisect(lambda p: _binom_cdf(k, n, p), alpha / 2, increasing=False)
+    return low, high
