@@ -93,3 +93,10 @@ def normalize_batch_size(batch_size) -> torch.Size:
         f"batch_size={batch_size!r} is invalid: expected None, a non-negative int or a sequence "
         "of them, e.g. batch_size=1024 or batch_size=(8, 128)."
     )
+
+
+class MissingKeyError(KeyError):
+    """A ``KeyError`` whose message prints as written (no repr quoting)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from sbrl.envs.rigid_body import STATE_NAMES_13, normalize_quaternion, rigid_body_derivative, rigid_body_sets
-from sbrl.envs.safety_spec import NormReward, SafetySpec
-from sbrl.envs.system import ControlSystem
+from sbrl.envs.rigid_body import RigidBodySystem
 
 
-class Quadrotor(ControlSystem):
+class Quadrotor(RigidBodySystem):
     """A quadrotor ``(r, v, q, w)`` driven by four rotor thrusts ``f1..f4`` in ``[0, 12]`` (hover 2.5).
 
     Index 2 of r is altitude; gravity ``(0, 0, -g)``; m = 1, J = I, rotor arm l/2 = 0.5, yaw drag
@@ -43,42 +41,31 @@ class Quadrotor(ControlSystem):
         yaw_drag: float = 0.01,
         gravity: float = 10.0,
     ):
-        initial, unsafe, state_space = rigid_body_sets(
-            start_position=[-8.0, -6.0, 9.0],
-            start_quaternion=[1.0, 0.0, 0.0, 0.0],
-            position_low=[-12.0, -10.0, -3.0],
-            position_high=[4.0, 4.0, 12.0],
-            cylinder_axes=(0, 1),
-            cylinder_center=[-4.5, -4.0],
-            height_axis=2,
-        )
-        spec = SafetySpec(13, initial, unsafe, state_space, reward=NormReward(dims=(0, 1, 2)))
         super().__init__(
-            state_dim=13,
             action_low=[0.0] * 4,
             action_high=[12.0] * 4,
             dt=dt,
             substeps=substeps,
             horizon=horizon,
-            noise_std=[position_noise] * 3 + [velocity_noise] * 3 + [0.0] * 7,
-            noise_per_substep=False,
-            safety_spec=spec,
-            state_names=STATE_NAMES_13,
+            position_noise=position_noise,
+            velocity_noise=velocity_noise,
+            mass=mass,
+            inertia=inertia,
+            gravity=[0.0, 0.0, -float(gravity)],
+            start_position=[-8.0, -6.0, 9.0],
+            start_quaternion=[1.0, 0.0, 0.0, 0.0],
+            position_low=[-12.0, -10.0, -3.0],
+            position_high=[4.0, 4.0, 12.0],
+            cylinder_center=[-4.5, -4.0],
         )
-        self.mass = float(mass)
         self.arm = float(length) / 2
         self.yaw_drag = float(yaw_drag)
-        self.register_buffer("inertia", torch.as_tensor(inertia, dtype=torch.float32))
-        self.register_buffer("gravity", torch.tensor([0.0, 0.0, -float(gravity)]))
 
-    def dynamics(self, state, action):
+    def body_wrench(self, action):
         f1, f2, f3, f4 = action.unbind(-1)
         zero = torch.zeros_like(f1)
-        thrust = torch.stack((zero, zero, f1 + f2 + f3 + f4), dim=-1)
+        force = torch.stack((zero, zero, f1 + f2 + f3 + f4), dim=-1)
         moment = torch.stack(
             (self.arm * (f4 - f2), self.arm * (f3 - f1), self.yaw_drag * (f1 - f2 + f3 - f4)), dim=-1
         )
-        return rigid_body_derivative(state, thrust, moment, self.mass, self.inertia, self.gravity)
-
-    def project(self, state):
-        return normalize_quaternion(state)
+        return force, moment

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from sbrl.envs.system import ControlSystem
+
 
 def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     """Hamilton product ``p (x) q`` of ``(..., 4)`` quaternions.
@@ -83,40 +85,86 @@ def normalize_quaternion(state: torch.Tensor) -> torch.Tensor:
     return torch.cat((state[..., :6], q, state[..., 10:]), dim=-1)
 
 
-def rigid_body_sets(start_position, start_quaternion, position_low, position_high, cylinder_axes, cylinder_center, height_axis):
-    """S0, Su and S of a 13-state landing/maneuver task, as ``(initial, unsafe, state_space)``.
+class RigidBodySystem(ControlSystem):
+    """Base of the 13-state systems: state ``(r, v, q, w)``, noise on r and v after each step,
+    the quaternion renormalised after each step, and the sets of a fly-to-the-origin task.
 
     S0: position in the ball of radius 0.1 around ``start_position``, zero velocities, attitude
     ``start_quaternion``. Su: the cylinder ``||r[cylinder_axes] - cylinder_center|| <= 1`` with
     ``-2 <= r[height_axis] <= 5``. S: the position box, velocities and rates in ``[-10, 10]^3``,
-    the attitude uniform on the unit sphere.
+    the attitude uniform on the unit sphere. Reward ``-||r||_2``.
     """
-    from sbrl.envs.sets import Ball, Box, Point, Product, UnitSphere
 
-    initial = Product(
-        [
-            Ball(start_position, 0.1, dims=(0, 1, 2)),
-            Point([0.0, 0.0, 0.0], dims=(3, 4, 5)),
-            Point(start_quaternion, dims=(6, 7, 8, 9)),
-            Point([0.0, 0.0, 0.0], dims=(10, 11, 12)),
-        ],
-        state_dim=13,
-    )
-    unsafe = Product(
-        [Ball(cylinder_center, 1.0, dims=cylinder_axes), Box([-2.0], [5.0], dims=(height_axis,))],
-        state_dim=13,
-    )
-    ten = [10.0, 10.0, 10.0]
-    state_space = Product(
-        [
-            Box(position_low, position_high, dims=(0, 1, 2)),
-            Box([-x for x in ten], ten, dims=(3, 4, 5)),
-            UnitSphere(dims=(6, 7, 8, 9)),
-            Box([-x for x in ten], ten, dims=(10, 11, 12)),
-        ],
-        state_dim=13,
-    )
-    return initial, unsafe, state_space
+    def __init__(
+        self,
+        *,
+        action_low,
+        action_high,
+        dt: float,
+        substeps: int,
+        horizon: int,
+        position_noise: float,
+        velocity_noise: float,
+        mass: float,
+        inertia,
+        gravity,
+        start_position,
+        start_quaternion,
+        position_low,
+        position_high,
+        cylinder_center,
+        cylinder_axes=(0, 1),
+        height_axis: int = 2,
+    ):
+        from sbrl.envs.safety_spec import NormReward, SafetySpec
+        from sbrl.envs.sets import Ball, Box, Point, Product, UnitSphere
 
+        zeros, ten = [0.0, 0.0, 0.0], [10.0, 10.0, 10.0]
+        initial = Product(
+            [
+                Ball(start_position, 0.1, dims=(0, 1, 2)),
+                Point(zeros, dims=(3, 4, 5)),
+                Point(start_quaternion, dims=(6, 7, 8, 9)),
+                Point(zeros, dims=(10, 11, 12)),
+            ],
+            state_dim=13,
+        )
+        unsafe = Product(
+            [Ball(cylinder_center, 1.0, dims=cylinder_axes), Box([-2.0], [5.0], dims=(height_axis,))],
+            state_dim=13,
+        )
+        state_space = Product(
+            [
+                Box(position_low, position_high, dims=(0, 1, 2)),
+                Box([-x for x in ten], ten, dims=(3, 4, 5)),
+                UnitSphere(dims=(6, 7, 8, 9)),
+                Box([-x for x in ten], ten, dims=(10, 11, 12)),
+            ],
+            state_dim=13,
+        )
+        super().__init__(
+            state_dim=13,
+            action_low=action_low,
+            action_high=action_high,
+            dt=dt,
+            substeps=substeps,
+            horizon=horizon,
+            noise_std=[position_noise] * 3 + [velocity_noise] * 3 + [0.0] * 7,
+            noise_per_substep=False,
+            safety_spec=SafetySpec(13, initial, unsafe, state_space, reward=NormReward(dims=(0, 1, 2))),
+            state_names=("r0", "r1", "r2", "v0", "v1", "v2", "qw", "qx", "qy", "qz", "w0", "w1", "w2"),
+        )
+        self.mass = float(mass)
+        self.register_buffer("inertia", torch.as_tensor(inertia, dtype=torch.float32))
+        self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float32))
 
-STATE_NAMES_13 = ("r0", "r1", "r2", "v0", "v1", "v2", "qw", "qx", "qy", "qz", "w0", "w1", "w2")
+    def body_wrench(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # pragma: no cover
+        """Body-frame force and moment produced by ``action``."""
+        raise NotImplementedError
+
+    def dynamics(self, state, action):
+        force, moment = self.body_wrench(action)
+        return rigid_body_derivative(state, force, moment, self.mass, self.inertia, self.gravity)
+
+    def project(self, state):
+        return normalize_quaternion(state)

@@ -6,12 +6,10 @@ import math
 
 import torch
 
-from sbrl.envs.rigid_body import STATE_NAMES_13, normalize_quaternion, rigid_body_derivative, rigid_body_sets
-from sbrl.envs.safety_spec import NormReward, SafetySpec
-from sbrl.envs.system import ControlSystem
+from sbrl.envs.rigid_body import RigidBodySystem
 
 
-class Rocket(ControlSystem):
+class Rocket(RigidBodySystem):
     """A rigid rocket ``(r, v, q, w)`` driven by a body-frame thrust vector ``T_B`` in ``[-20, 20]^3``.
 
     Index 0 of r is altitude; gravity ``(-g, 0, 0)``; m = 1, J = diag(0.5, 1, 1), the thrust acts at
@@ -45,36 +43,24 @@ class Rocket(ControlSystem):
         length: float = 1.0,
         gravity: float = 10.0,
     ):
-        initial, unsafe, state_space = rigid_body_sets(
-            start_position=[10.0, -8.0, 5.0],
-            start_quaternion=[math.cos(0.75), 0.0, 0.0, math.sin(0.75)],
-            position_low=[-5.0, -15.0, -5.0],
-            position_high=[15.0, 5.0, 10.0],
-            cylinder_axes=(0, 1),
-            cylinder_center=[5.0, 0.0],
-            height_axis=2,
-        )
-        spec = SafetySpec(13, initial, unsafe, state_space, reward=NormReward(dims=(0, 1, 2)))
         super().__init__(
-            state_dim=13,
             action_low=[-20.0] * 3,
             action_high=[20.0] * 3,
             dt=dt,
             substeps=substeps,
             horizon=horizon,
-            noise_std=[position_noise] * 3 + [velocity_noise] * 3 + [0.0] * 7,
-            noise_per_substep=False,
-            safety_spec=spec,
-            state_names=STATE_NAMES_13,
+            position_noise=position_noise,
+            velocity_noise=velocity_noise,
+            mass=mass,
+            inertia=inertia,
+            gravity=[-float(gravity), 0.0, 0.0],
+            start_position=[10.0, -8.0, 5.0],
+            start_quaternion=[math.cos(0.75), 0.0, 0.0, math.sin(0.75)],
+            position_low=[-5.0, -15.0, -5.0],
+            position_high=[15.0, 5.0, 10.0],
+            cylinder_center=[5.0, 0.0],
         )
-        self.mass = float(mass)
-        self.register_buffer("inertia", torch.as_tensor(inertia, dtype=torch.float32))
-        self.register_buffer("gravity", torch.tensor([-float(gravity), 0.0, 0.0]))
         self.register_buffer("thrust_point", torch.tensor([-float(length) / 2, 0.0, 0.0]))
 
-    def dynamics(self, state, action):
-        moment = torch.linalg.cross(self.thrust_point.expand_as(action), action, dim=-1)
-        return rigid_body_derivative(state, action, moment, self.mass, self.inertia, self.gravity)
-
-    def project(self, state):
-        return normalize_quaternion(state)
+    def body_wrench(self, action):
+        return action, torch.linalg.cross(self.thrust_point.expand_as(action), action, dim=-1)

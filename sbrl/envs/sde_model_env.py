@@ -1,0 +1,221 @@
+"""The neural-SDE world model as a TorchRL model-based environment."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from sbrl._validation import check_finite, check_last_dim, check_positive_float, check_positive_int, normalize_batch_size
+from sbrl.envs.safe_control_env import SafeControlEnv, safety_output_specs
+from sbrl.envs.safety_spec import SafetySpec
+from sbrl.modules.neural_sde import SOLVERS, NeuralSDE
+
+
+class SDEModelEnv(ModelBasedEnvBase):
+    """Imagined rollouts of a :class:`~sbrl.modules.NeuralSDE` with the known reward and sets.
+
+    Contract:
+
+    * ``step`` reads ``observation`` and ``action`` (clipped to the action bounds, as the real env
+      does), integrates the SDE over one control interval ``dt`` with ``torchsde.sdeint`` (the
+      ``solver`` and ``substeps`` given here) and writes the next ``observation``, ``reward`` =
+      r(s_t, a_t) from the safety spec, and ``cost`` / ``unsafe_margin`` of the reached state.
+    * it never emits ``done``: a rollout runs its full length for the whole batch.
+    * ``reset`` starts from ``observation`` in the input tensordict when present (its batch size sets
+      the batch), else samples S0 for ``batch_size`` copies.
+    * the noise comes from the env's ``torch.Generator`` (``seed``): one draw of shape
+      ``(substeps, *batch, state_dim)`` per step, so a seed reproduces a rollout.
+    * nothing is detached: gradients of any function of ``env.rollout`` reach the policy and, unless
+      its parameters are frozen, the model. :meth:`imagine` is the same rollout without TorchRL's
+      per-step machinery (the fused path the losses use); it gives the same trajectories and
+      gradients under the same seed.
+
+    Args:
+        sde (NeuralSDE): the model.
+        safety_spec (SafetySpec): the known S0, Su, S and reward.
+        action_low, action_high (tensor-like): the action bounds.
+        dt (float): control interval.
+        horizon (int): default rollout length of :meth:`imagine`.
+        batch_size (int or sequence, optional): copies sampled by a reset without states.
+        device: where the model runs. Default ``"cpu"``.
+        seed (int, optional): seed of the noise and S0 generator.
+        substeps (int): solver steps per control interval. Default 1.
+        solver (str): ``"euler"`` (Euler–Maruyama, default) or ``"milstein"``.
+        noise (bool): sample the diffusion (default) or roll out the drift only.
+
+    Example:
+        >>> from sbrl.envs import make
+        >>> from sbrl.modules import NeuralSDE
+        >>> real = make("sde2d", batch_size=4, seed=0)
+        >>> model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), seed=0)
+        >>> td = model.rollout(5, tensordict=model.reset(real.reset()), auto_reset=False)
+        >>> td["next", "observation"].shape, bool(td["next", "done"].any())
+        (torch.Size([4, 5, 2]), False)
+    """
+
+    def __init__(
+        self,
+        sde: NeuralSDE,
+        safety_spec: SafetySpec,
+        action_low,
+        action_high,
+        dt: float,
+        horizon: int,
+        batch_size=None,
+        device="cpu",
+        seed: int | None = None,
+        substeps: int = 1,
+        solver: str = "euler",
+        noise: bool = True,
+    ):
+        if not isinstance(sde, NeuralSDE):
+            raise TypeError(f"sde must be a sbrl.modules.NeuralSDE, got {type(sde).__name__}.")
+        if not isinstance(safety_spec, SafetySpec):
+            raise TypeError(f"safety_spec must be a SafetySpec, got {type(safety_spec).__name__}.")
+        if safety_spec.state_dim != sde.state_dim:
+            raise ValueError(
+                f"the SDE models {sde.state_dim} states but the safety spec has {safety_spec.state_dim}."
+            )
+        if solver not in SOLVERS:
+            raise ValueError(f"solver={solver!r} is not supported; choose one of {SOLVERS}.")
+        super().__init__(sde, device=device, batch_size=normalize_batch_size(batch_size))
+        self.safety_spec = safety_spec.to(self.device)
+        self.dt = check_positive_float("dt", dt)
+        self.horizon = check_positive_int("horizon", horizon)
+        self.substeps = check_positive_int("substeps", substeps)
+        self.solver = solver
+        self.noise = bool(noise)
+        low = torch.as_tensor(action_low, dtype=torch.float32, device=self.device).reshape(-1)
+        high = torch.as_tensor(action_high, dtype=torch.float32, device=self.device).reshape(-1)
+        if low.numel() != sde.action_dim or high.numel() != sde.action_dim:
+            raise ValueError(f"action bounds must have {sde.action_dim} entries, got {low.tolist()} and {high.tolist()}.")
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        self.rng = torch.Generator(device=self.device)
+        self.rng.manual_seed(int(torch.empty((), dtype=torch.int64).random_()) if seed is None else int(seed))
+        self._make_specs()
+
+    @classmethod
+    def from_env(cls, env: SafeControlEnv, sde: NeuralSDE, **kwargs) -> "SDEModelEnv":
+        """A model env with the safety spec, action bounds, ``dt`` and horizon of a real env."""
+        if not isinstance(env, SafeControlEnv):
+            raise TypeError(f"env must be a SafeControlEnv (see sbrl.envs.make), got {type(env).__name__}.")
+        system = env.system
+        kwargs.setdefault("device", env.device)
+        kwargs.setdefault("batch_size", env.batch_size)
+        return cls(sde, system.safety_spec, system.action_low, system.action_high, system.dt, system.horizon, **kwargs)
+
+    @property
+    def sde(self) -> NeuralSDE:
+        """The neural SDE (also ``world_model``)."""
+        return self.world_model
+
+    def _make_specs(self) -> None:
+        bs, dev = self.batch_size, self.device
+        self.observation_spec = Composite(**safety_output_specs(self.sde.state_dim, bs, dev), shape=bs, device=dev)
+        self.action_spec = Bounded(
+            low=self.action_low.expand(*bs, -1), high=self.action_high.expand(*bs, -1),
+            shape=(*bs, self.sde.action_dim), device=dev, dtype=torch.float32,
+        )
+        self.reward_spec = Unbounded(shape=(*bs, 1), device=dev, dtype=torch.float32)
+        flag = Categorical(2, shape=(*bs, 1), device=dev, dtype=torch.bool)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), shape=bs, device=dev)
+
+    # -- the transition, shared by step and imagine --------------------------------------------
+    def _draw_noise(self, state: torch.Tensor) -> torch.Tensor:
+        """Standard normals for one step, ``(substeps, *batch, state_dim)``; zeros with noise off."""
+        shape = (self.substeps, *state.shape)
+        if not self.noise:
+            return torch.zeros(shape, device=state.device, dtype=state.dtype)
+        return torch.randn(shape, generator=self.rng, device=state.device, dtype=state.dtype)
+
+    def _clip(self, action: torch.Tensor) -> torch.Tensor:
+        check_last_dim("action", action, self.sde.action_dim)
+        return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
+
+    def _outputs(self, state, action, next_state) -> dict:
+        margin = self.safety_spec.unsafe_margin(next_state).unsqueeze(-1)
+        return {
+            "observation": next_state,
+            "reward": self.safety_spec.reward(state, action).unsqueeze(-1),
+            "cost": (margin >= 0).to(next_state.dtype),
+            "unsafe_margin": margin,
+        }
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get("observation")
+        check_last_dim("observation", state, self.sde.state_dim)
+        action = self._clip(tensordict.get("action"))
+        z = self._draw_noise(state)
+        next_state = self.sde.step(state, action, self.dt, z, solver=self.solver)
+        done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {**self._outputs(state, action, next_state), "done": done, "terminated": done.clone()},
+            batch_size=tensordict.batch_size,
+            device=self.device,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and "observation" in tensordict.keys():
+            state = tensordict.get("observation")
+            check_last_dim("observation", state, self.sde.state_dim)
+            check_finite("observation", state)
+            shape = tensordict.batch_size
+        else:
+            shape = tensordict.batch_size if tensordict is not None and tensordict.batch_dims else self.batch_size
+            state = self.safety_spec.sample_initial(shape.numel(), self.rng).reshape(*shape, self.sde.state_dim)
+        margin = self.safety_spec.unsafe_margin(state).unsqueeze(-1)
+        done = torch.zeros(*shape, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {"observation": state, "cost": (margin >= 0).to(state.dtype), "unsafe_margin": margin,
+             "done": done, "terminated": done.clone()},
+            batch_size=shape,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(int(torch.empty((), dtype=torch.int64).random_()) if seed is None else int(seed))
+
+    # -- the fused closed-loop rollout ---------------------------------------------------------
+    def imagine(self, policy, initial_state: torch.Tensor, horizon: int | None = None) -> TensorDict:
+        """Closed-loop rollout of ``policy`` from ``initial_state``, with gradients, without TorchRL's per-step overhead.
+
+        Gives the same tensordict entries as ``env.rollout(horizon, policy, tensordict=env.reset(td),
+        auto_reset=False)`` (``observation``, ``action`` and ``next``'s ``observation``, ``reward``,
+        ``cost``, ``unsafe_margin``), of shape ``(*batch, horizon)``, from the same noise draws. With
+        the Euler solver it integrates with :meth:`NeuralSDE.euler_step`; other solvers go through
+        ``torchsde``.
+
+        Args:
+            policy: a module reading ``observation`` from a tensordict and writing ``action``.
+            initial_state: ``(*batch, state_dim)`` start states.
+            horizon: number of steps (default: the env's horizon).
+        """
+        horizon = self.horizon if horizon is None else check_positive_int("horizon", horizon)
+        check_last_dim("initial_state", initial_state, self.sde.state_dim)
+        check_finite("initial_state", initial_state)
+        batch = initial_state.shape[:-1]
+        state = initial_state
+        steps = []
+        for _ in range(horizon):
+            action = self._clip(policy(TensorDict({"observation": state}, batch_size=batch)).get("action"))
+            z = self._draw_noise(state)
+            if self.solver == "euler":
+                next_state = self.sde.euler_step(state, action, self.dt, z)
+            else:
+                next_state = self.sde.step(state, action, self.dt, z, solver=self.solver)
+            steps.append((state, action, self._outputs(state, action, next_state)))
+            state = next_state
+        t_dim = len(batch)
+        out = TensorDict(
+            {
+                "observation": torch.stack([s for s, _, _ in steps], t_dim),
+                "action": torch.stack([a for _, a, _ in steps], t_dim),
+                "next": {k: torch.stack([o[k] for _, _, o in steps], t_dim) for k in steps[0][2]},
+            },
+            batch_size=(*batch, horizon),
+            device=self.device,
+        )
+        return out

@@ -1,0 +1,108 @@
+"""Fit the neural SDE on real transitions from a TorchRL replay buffer."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
+from tqdm.auto import tqdm
+
+from sbrl._validation import check_positive_int
+from sbrl.objectives.sde_model_loss import SDEModelLoss
+
+
+class TrainingDivergedError(RuntimeError):
+    """A loss became NaN/inf or exploded; the caller keeps its last good checkpoint."""
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit_model` measured: the loss per step and the last diagnostics."""
+
+    nll: list[float] = field(default_factory=list)
+    mse: float = float("nan")
+    pred_std: float = float("nan")
+
+
+def fit_model(
+    loss: SDEModelLoss,
+    buffer: ReplayBuffer,
+    steps: int,
+    batch_size: int = 256,
+    optimizer: torch.optim.Optimizer | None = None,
+    lr: float = 1e-3,
+    refit_normalization: bool = True,
+    explode_factor: float = 1e3,
+    progress: bool = False,
+) -> FitResult:
+    """Take ``steps`` gradient steps of ``loss`` (an :class:`SDEModelLoss`) on batches from ``buffer``.
+
+    Only the model's parameters move (``loss.sde``); pass the trainer's ``optimizer`` to keep its
+    state across calls, or let this create an Adam with ``lr``. With ``refit_normalization`` the
+    model's normalisations are fitted on everything in the buffer first (do this while the data are
+    still few; freeze it later for a stable model).
+
+    Raises :class:`TrainingDivergedError` if the loss becomes non-finite or grows above
+    ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
+    would have stored the bad update.
+
+    Args:
+        loss: the likelihood loss wrapping the model.
+        buffer: a TorchRL replay buffer of real transitions (keys as set on ``loss``).
+        steps: gradient steps.
+        batch_size: transitions per step.
+        optimizer: optimiser over ``loss.sde.parameters()``; default Adam(lr).
+        lr: learning rate of the default optimiser.
+        refit_normalization: fit the normalisations on the buffer's content first.
+        explode_factor: divergence threshold (see above).
+        progress: show a tqdm bar.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage
+        >>> from sbrl.modules import NeuralSDE
+        >>> s = torch.randn(512, 1)
+        >>> a = torch.randn(512, 1)
+        >>> data = TensorDict({"observation": s, "action": a, ("next", "observation"): s + 0.1 * a}, [512])
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(1000)); _ = rb.extend(data)
+        >>> result = fit_model(SDEModelLoss(NeuralSDE(1, 1, hidden=16, depth=1), dt=0.1), rb, steps=50)
+        >>> result.nll[-1] < result.nll[0]
+        True
+    """
+    steps = check_positive_int("steps", steps)
+    batch_size = check_positive_int("batch_size", batch_size)
+    if len(buffer) == 0:
+        raise ValueError("the replay buffer is empty; collect real transitions before fitting the model.")
+    sde = loss.sde
+    if refit_normalization:
+        everything: TensorDictBase = buffer[:]
+        sde.fit_normalization(
+            loss._get(everything, "observation"), loss._get(everything, "action"),
+            loss._get(everything, "next_observation"), loss.dt,
+        )
+    if optimizer is None:
+        optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
+    result = FitResult()
+    first = None
+    bar = tqdm(range(steps), desc="model", disable=not progress, leave=False)
+    for step in bar:
+        out = loss(buffer.sample(batch_size))
+        value = out["loss_model_nll"]
+        v = float(value.detach())
+        first = v if first is None else first
+        if not math.isfinite(v) or abs(v) > explode_factor * abs(first) + 1e3:
+            raise TrainingDivergedError(
+                f"model NLL diverged at step {step}: {v!r} (first value {first:.4g}); lower the learning "
+                "rate or check the data for outliers. The model was not updated with this batch."
+            )
+        optimizer.zero_grad(set_to_none=True)
+        value.backward()
+        optimizer.step()
+        result.nll.append(v)
+        if progress:
+            bar.set_postfix(nll=f"{v:.3f}")
+    result.mse, result.pred_std = float(out["model_mse"]), float(out["model_pred_std"])
+    return result

@@ -1,0 +1,218 @@
+"""The generative model of the paper: a neural Itô SDE over the state with diagonal noise."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torchsde
+from torch import nn
+from torch.nn import functional as F
+from torchrl.modules import MLP
+
+from sbrl._validation import check_finite, check_last_dim, check_positive_float, check_positive_int
+from sbrl.modules.brownian import GridBrownian
+from sbrl.modules.normalizer import Normalizer
+
+SOLVERS = ("euler", "milstein")
+
+
+class NeuralSDE(nn.Module):
+    """``ds = f(s, a) dt + g(s) dW``: drift and diagonal diffusion as MLPs over normalised inputs.
+
+    * ``drift(s, a)``: an MLP on the normalised ``(s, a)`` (control-affine by default, see
+      ``control_affine``) whose output is de-normalised by the spread of the finite-difference
+      velocities ``(s' - s) / dt`` seen in the data.
+    * ``diffusion(s)``: ``floor + scale * softplus(MLP(normalised s))`` > 0, ``scale`` the spread of
+      the increments per square-root second in the data; exactly zero in deterministic mode.
+    * Both normalisations are buffers set by :meth:`fit_normalization`, so checkpoints carry them.
+    * :meth:`step` integrates one control interval with ``torchsde.sdeint`` and the action held;
+      :meth:`euler_step` is the same Euler–Maruyama step written out (the fused path); with one
+      Euler substep the transition density is the Gaussian of :meth:`transition`.
+
+    Args:
+        state_dim (int), action_dim (int): sizes.
+        hidden (int): width of the drift MLP. Default 128.
+        depth (int): hidden layers of the drift MLP. Default 3.
+        diffusion_hidden (int): width of the diffusion MLP. Default 64.
+        diffusion_depth (int): hidden layers of the diffusion MLP. Default 2.
+        diffusion_floor (float): the smallest diffusion, in state units per sqrt(second). Default 1e-4.
+        deterministic (bool): ``g = 0`` (for deterministic environments). Default ``False``.
+        activation (type): activation class. Default ``nn.SiLU``.
+        control_affine (bool): structure the drift as ``f0(s) + G(s) a`` (one MLP of ``s`` giving
+            ``f0`` and the matrix ``G``), true of all four benchmark systems and of most mechanical
+            systems; ``False`` gives a plain MLP of ``(s, a)``. Both add a linear skip path on the
+            normalised ``(s, a)``. Default ``True``.
+
+    Example:
+        >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
+        >>> s, a = torch.zeros(5, 2), torch.zeros(5, 1)
+        >>> sde.step(s, a, dt=0.1, z=torch.randn(1, 5, 2)).shape
+        torch.Size([5, 2])
+        >>> mean, std = sde.transition(s, a, dt=0.1)
+        >>> bool((std > 0).all())
+        True
+    """
+
+    noise_type = "diagonal"
+    sde_type = "ito"
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        hidden: int = 128,
+        depth: int = 3,
+        diffusion_hidden: int = 64,
+        diffusion_depth: int = 2,
+        diffusion_floor: float = 1e-4,
+        deterministic: bool = False,
+        activation: type[nn.Module] = nn.SiLU,
+        control_affine: bool = True,
+    ):
+        super().__init__()
+        self.state_dim = check_positive_int("state_dim", state_dim)
+        self.action_dim = check_positive_int("action_dim", action_dim)
+        check_positive_int("hidden", hidden)
+        check_positive_int("depth", depth, allow_zero=True)
+        check_positive_int("diffusion_hidden", diffusion_hidden)
+        check_positive_int("diffusion_depth", diffusion_depth, allow_zero=True)
+        self.diffusion_floor = check_positive_float("diffusion_floor", diffusion_floor)
+        self.deterministic = bool(deterministic)
+        self.state_norm = Normalizer(state_dim)
+        self.action_norm = Normalizer(action_dim)
+        self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
+        self.register_buffer("diffusion_scale", torch.ones(state_dim))
+        self.control_affine = bool(control_affine)
+        if self.control_affine:
+            # f(s, a) = f0(s) + G(s) a: one MLP of s gives f0 and the d x m input matrix G.
+            self.drift_net = MLP(
+                in_features=state_dim,
+                out_features=state_dim * (1 + action_dim),
+                num_cells=[hidden] * depth,
+                activation_class=activation,
+            )
+        else:
+            self.drift_net = MLP(
+                in_features=state_dim + action_dim,
+                out_features=state_dim,
+                num_cells=[hidden] * depth,
+                activation_class=activation,
+            )
+        # A linear skip path on the normalised (s, a): the dominant linear terms (r_dot = v, say) are
+        # then fitted exactly instead of approximated by the MLP.
+        self.drift_skip = nn.Linear(state_dim + action_dim, state_dim)
+        self.diffusion_net = MLP(
+            in_features=state_dim,
+            out_features=state_dim,
+            num_cells=[diffusion_hidden] * diffusion_depth,
+            activation_class=activation,
+        )
+
+    # -- normalisation ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def fit_normalization(self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor, dt: float) -> None:
+        """Fit the input and output normalisations from transitions ``(s, a, s')`` of step ``dt``."""
+        dt = check_positive_float("dt", dt)
+        self._check(states, actions)
+        check_last_dim("next_states", next_states, self.state_dim)
+        check_finite("next_states", next_states)
+        self.state_norm.fit(states)
+        self.action_norm.fit(actions)
+        increments = (next_states - states).reshape(-1, self.state_dim)
+        self.velocity_norm.fit(increments / dt)
+        self.diffusion_scale.copy_((increments.std(0) / math.sqrt(dt)).clamp_min(self.diffusion_floor))
+
+    # -- coefficients ----------------------------------------------------------------------------
+    def _check(self, state: torch.Tensor, action: torch.Tensor | None = None) -> None:
+        check_last_dim("state", state, self.state_dim)
+        check_finite("state", state)
+        if action is not None:
+            check_last_dim("action", action, self.action_dim)
+            check_finite("action", action)
+
+    def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``f(s, a)``, shape ``(*batch, state_dim)``."""
+        s, a = self.state_norm(state), self.action_norm(action)
+        x = torch.cat((s, a), dim=-1)
+        if self.control_affine:
+            out = self.drift_net(s)
+            f0, gain = out[..., : self.state_dim], out[..., self.state_dim :]
+            gain = gain.unflatten(-1, (self.state_dim, self.action_dim))
+            raw = f0 + (gain @ a.unsqueeze(-1)).squeeze(-1)
+        else:
+            raw = self.drift_net(x)
+        return self.velocity_norm.denormalize(raw + self.drift_skip(x))
+
+    def diffusion(self, state: torch.Tensor) -> torch.Tensor:
+        """``g(s) > 0`` (zeros in deterministic mode), shape ``(*batch, state_dim)``."""
+        if self.deterministic:
+            return torch.zeros_like(state)
+        raw = self.diffusion_net(self.state_norm(state))
+        return self.diffusion_floor + self.diffusion_scale * F.softplus(raw)
+
+    def transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean ``s + f dt`` and std ``g sqrt(dt)`` of one Euler–Maruyama step (its exact density)."""
+        return state + self.drift(state, action) * dt, self.diffusion(state) * math.sqrt(dt)
+
+    # -- integration -----------------------------------------------------------------------------
+    def euler_step(self, state: torch.Tensor, action: torch.Tensor, dt: float, z: torch.Tensor) -> torch.Tensor:
+        """Euler–Maruyama over ``[0, dt]`` in ``z.shape[0]`` substeps from normals ``z`` (the fused path).
+
+        Same arithmetic, in the same order, as ``torchsde``'s Euler solver fed by
+        :class:`~sbrl.modules.brownian.GridBrownian` with the same ``z``.
+        """
+        h = dt / z.shape[0]
+        for k in range(z.shape[0]):
+            state = state + self.drift(state, action) * h + self.diffusion(state) * (z[k] * h**0.5)
+        return state
+
+    def step(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        dt: float,
+        z: torch.Tensor | None = None,
+        solver: str = "euler",
+    ) -> torch.Tensor:
+        """One control step: ``torchsde.sdeint`` over ``[0, dt]`` with the action held.
+
+        Args:
+            state: ``(*batch, state_dim)``; action: ``(*batch, action_dim)``.
+            dt: the control interval.
+            z: standard normals of shape ``(substeps, *batch, state_dim)``; their count sets the
+                number of substeps. ``None``: one noise-free substep.
+            solver: ``"euler"`` (Euler–Maruyama, default) or ``"milstein"``.
+        """
+        if solver not in SOLVERS:
+            raise ValueError(f"solver={solver!r} is not supported; choose one of {SOLVERS}.")
+        batch = state.shape[:-1]
+        if z is None:
+            z = torch.zeros(1, *batch, self.state_dim, device=state.device, dtype=state.dtype)
+        if z.shape[1:] != state.shape:
+            raise ValueError(f"z has shape {tuple(z.shape)}; expected (substeps, {', '.join(map(str, state.shape))}).")
+        substeps = z.shape[0]
+        flat_state = state.reshape(-1, self.state_dim)
+        flat_action = action.reshape(-1, self.action_dim)
+        bm = GridBrownian(z.reshape(substeps, -1, self.state_dim), t0=0.0, step=dt / substeps)
+        ts = torch.tensor([0.0, dt], device=state.device, dtype=state.dtype)
+        path = torchsde.sdeint(_HeldAction(self, flat_action), flat_state, ts, bm=bm, method=solver, dt=dt / substeps)
+        return path[-1].reshape(state.shape)
+
+
+class _HeldAction(nn.Module):
+    """The SDE of one control interval: ``NeuralSDE`` with the action held (zero-order hold)."""
+
+    noise_type = "diagonal"
+    sde_type = "ito"
+
+    def __init__(self, sde: NeuralSDE, action: torch.Tensor):
+        super().__init__()
+        self.sde = sde
+        self.action = action
+
+    def f(self, t, y):
+        return self.sde.drift(y, self.action)
+
+    def g(self, t, y):
+        return self.sde.diffusion(y)

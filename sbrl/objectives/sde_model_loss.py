@@ -1,0 +1,119 @@
+"""Maximum-likelihood loss of the neural SDE on real transitions."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from sbrl._validation import MissingKeyError, check_finite, check_last_dim, check_positive_float
+from sbrl.modules.neural_sde import NeuralSDE
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+class SDEModelLoss(LossModule):
+    """Negative log-likelihood of real transitions ``(s, a, s')`` under one Euler–Maruyama step.
+
+    With one Euler substep over the control interval ``dt`` the model's transition density is
+    exactly ``N(s + f(s, a) dt, diag(g(s)^2 dt))``, so the loss is that Gaussian's NLL, summed over
+    the state coordinates and averaged over the batch: all transitions at once, no sequential
+    integration. In deterministic mode (``g = 0``) the density degenerates; the loss is then the
+    squared one-step error in units of the data's increment spread (the NLL of a fixed Gaussian).
+
+    Keys (configurable with :meth:`set_keys`): ``observation``, ``action``,
+    ``next_observation`` (default ``("next", "observation")``).
+
+    Returns a tensordict with ``loss_model_nll`` and detached diagnostics ``model_mse`` (one-step
+    mean squared error of the mean prediction) and ``model_pred_std`` (mean predicted step std).
+
+    Args:
+        sde (NeuralSDE): the model.
+        dt (float): the control interval of the transitions.
+
+    Example:
+        >>> from sbrl.modules import NeuralSDE
+        >>> loss = SDEModelLoss(NeuralSDE(2, 1, hidden=8, depth=1), dt=0.1)
+        >>> td = TensorDict({"observation": torch.randn(16, 2), "action": torch.randn(16, 1),
+        ...                  ("next", "observation"): torch.randn(16, 2)}, batch_size=[16])
+        >>> out = loss(td)
+        >>> sorted(out.keys())
+        ['loss_model_nll', 'model_mse', 'model_pred_std']
+        >>> loss.set_keys(next_observation="next_obs")
+        >>> loss(td)
+        Traceback (most recent call last):
+        ...
+        sbrl._validation.MissingKeyError: SDEModelLoss needs the key 'next_obs' (next_observation) in its input, ...
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable input keys.
+
+        Attributes:
+            observation (NestedKey): the state ``s``. Defaults to ``"observation"``.
+            action (NestedKey): the action ``a``. Defaults to ``"action"``.
+            next_observation (NestedKey): the reached state ``s'``. Defaults to ``("next", "observation")``.
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        next_observation: NestedKey = ("next", "observation")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(self, sde: NeuralSDE, dt: float):
+        super().__init__()
+        if not isinstance(sde, NeuralSDE):
+            raise TypeError(f"sde must be a sbrl.modules.NeuralSDE, got {type(sde).__name__}.")
+        self.sde = sde
+        self.dt = check_positive_float("dt", dt)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def _get(self, tensordict: TensorDictBase, field: str) -> torch.Tensor:
+        key = getattr(self.tensor_keys, field)
+        value = tensordict.get(key, None)
+        if value is None:
+            raise MissingKeyError(
+                f"SDEModelLoss needs the key {key!r} ({field}) in its input, which has keys "
+                f"{sorted(map(str, tensordict.keys(True, True)))}; set another with loss.set_keys({field}=...)."
+            )
+        return value
+
+    def _terms(self, tensordict: TensorDictBase):
+        state, action, next_state = (self._get(tensordict, k) for k in ("observation", "action", "next_observation"))
+        d = self.sde.state_dim
+        for name, value in (("observation", state), ("next_observation", next_state)):
+            check_last_dim(f"SDEModelLoss input {name!r}", value, d)
+            check_finite(f"SDEModelLoss input {name!r}", value)
+        check_last_dim("SDEModelLoss input 'action'", action, self.sde.action_dim)
+        check_finite("SDEModelLoss input 'action'", action)
+        mean, std = self.sde.transition(state, action, self.dt)
+        if self.sde.deterministic:
+            unit = self.sde.diffusion_scale * math.sqrt(self.dt)
+            nll = 0.5 * (((next_state - mean) / unit) ** 2).sum(-1)
+        else:
+            nll = (0.5 * ((next_state - mean) / std) ** 2 + std.log() + 0.5 * LOG_2PI).sum(-1)
+        return nll, mean, std, next_state
+
+    def nll(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Per-transition NLL (summed over coordinates), shape ``tensordict.batch_size``."""
+        return self._terms(tensordict)[0]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        nll, mean, std, next_state = self._terms(tensordict)
+        return TensorDict(
+            {
+                "loss_model_nll": nll.mean(),
+                "model_mse": ((next_state - mean) ** 2).mean().detach(),
+                "model_pred_std": std.mean().detach(),
+            },
+            batch_size=[],
+        )

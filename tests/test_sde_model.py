@@ -1,0 +1,294 @@
+"""The neural SDE, its TorchRL model env and its likelihood loss."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs.utils import check_env_specs
+
+from sbrl.envs import Box, ControlSystem, NormReward, SafeControlEnv, SafetySpec, SDEModelEnv, make
+from sbrl.model_fitting import TrainingDivergedError, fit_model
+from sbrl.modules import NeuralSDE
+from sbrl.objectives import SDEModelLoss
+
+
+# -- a known linear SDE, written as a user would write their own system --------------------------
+class LinearSDE(ControlSystem):
+    """ds = (A s + B a) dt + sigma dW, one Euler-Maruyama step per control step (exact Gaussian)."""
+
+    A = torch.tensor([[0.0, 1.0], [-1.0, -0.5]])
+    B = torch.tensor([[0.0], [1.0]])
+
+    def __init__(self, sigma=(0.1, 0.2), dt=0.1):
+        spec = SafetySpec(
+            state_dim=2,
+            initial_set=Box([-0.1, -0.1], [0.1, 0.1]),
+            unsafe_set=Box([2.0, 2.0], [3.0, 3.0]),
+            state_space=Box([-3.0, -3.0], [3.0, 3.0]),
+            reward=NormReward(dims=(0, 1)),
+        )
+        super().__init__(2, [-2.0], [2.0], dt, 1, 50, sigma, True, spec, ("p", "v"))
+
+    def dynamics(self, state, action):
+        return state @ self.A.T + action @ self.B.T
+
+
+def one_step_data(system, n, generator):
+    s = system.safety_spec.sample_state_space(n, generator)
+    low, high = system.action_low, system.action_high
+    a = low + (high - low) * torch.rand(n, system.action_dim, generator=generator)
+    s2 = system.step(s, a, generator=generator)
+    return TensorDict({"observation": s, "action": a, ("next", "observation"): s2}, batch_size=[n])
+
+
+def buffer_of(data):
+    rb = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
+    rb.extend(data)
+    return rb
+
+
+def fit(sde, data, dt, steps, lr=3e-3, batch=512):
+    loss = SDEModelLoss(sde, dt)
+    optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
+    rb = buffer_of(data)
+    # cosine decay over the run: the optimiser is ours, fit_model takes it as is
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps, eta_min=lr * 0.01)
+    history = []
+    for _ in range(steps // 500):
+        history += fit_model(loss, rb, steps=500, batch_size=batch, optimizer=optimizer, refit_normalization=not history).nll
+        for _ in range(500):
+            schedule.step()
+    return history
+
+
+def test_recovers_a_known_linear_sde():
+    system = LinearSDE()
+    g = torch.Generator().manual_seed(0)
+    train, test = one_step_data(system, 6000, g), one_step_data(system, 2000, g)
+    sde = NeuralSDE(2, 1, hidden=64, depth=2)
+    fit(sde, train, system.dt, steps=3000)
+    s, a = test["observation"], test["action"]
+    with torch.no_grad():
+        true_drift = system.dynamics(s, a)
+        rel = (sde.drift(s, a) - true_drift).norm() / true_drift.norm()
+        g_hat = sde.diffusion(s).mean(0)
+    assert rel < 0.10, f"drift relative error {rel:.3f}"
+    torch.testing.assert_close(g_hat, system.noise_std, rtol=0.10, atol=0.0)
+
+
+# (system, episodes, episode length, NLL margin on the noisy coordinates in nats per coordinate)
+BENCHMARK_FITS = [
+    ("sde2d", 40, 100, 0.1),
+    ("cartpole", 400, 10, 0.2),
+    ("rocket", 400, 10, 1.0),
+    ("quadrotor", 50, 80, 0.3),
+]
+
+
+def random_policy_transitions(name, episodes, length, seed):
+    """Transitions of uniformly random actions from S0, gathered by a TorchRL collector."""
+    env = make(name, batch_size=episodes, seed=seed, horizon=length)
+    torch.manual_seed(seed)
+    collector = Collector(env, None, frames_per_batch=episodes * length, total_frames=episodes * length)
+    data = next(iter(collector))
+    collector.shutdown()
+    return env.system, data.reshape(-1)
+
+
+@pytest.mark.parametrize("name, episodes, length, margin", BENCHMARK_FITS)
+def test_fits_benchmark_systems_near_the_true_density(name, episodes, length, margin):
+    system, train = random_policy_transitions(name, episodes, length, seed=0)
+    _, test = random_policy_transitions(name, episodes, length, seed=1)
+    assert 3000 <= train.shape[0] <= 5000
+    sde = NeuralSDE(system.state_dim, system.action_dim)
+    history = fit(sde, train, system.dt, steps=4000)
+    assert history[-1] < history[0]
+    s, a, s2 = test["observation"], system.clip_action(test["action"]), test["next", "observation"]
+    noisy = list(system.noisy_dims)
+    with torch.no_grad():
+        mean, std = sde.transition(s, a, system.dt)
+        model_nll = (0.5 * ((s2 - mean) / std) ** 2 + std.log() + 0.5 * math.log(2 * math.pi))[:, noisy].mean(0)
+        true_mean, true_std = system.step(s, a, noise=False)[:, noisy], system.step_noise_std[noisy]
+        true_nll = (0.5 * ((s2[:, noisy] - true_mean) / true_std) ** 2 + true_std.log() + 0.5 * math.log(2 * math.pi)).mean(0)
+        g_hat = sde.diffusion(s).mean(0)
+    gap = model_nll - true_nll
+    assert (gap < margin).all(), f"{name}: NLL gap per noisy coordinate {gap.tolist()} >= {margin}"
+    torch.testing.assert_close(g_hat[noisy], system.noise_std[noisy], rtol=0.15, atol=0.0)
+    quiet = [i for i in range(system.state_dim) if i not in noisy]
+    # noise-free coordinates: almost none of their motion is attributed to noise (a coordinate that
+    # never moves, like the rocket's roll rate, sits at the floor)
+    bound = torch.clamp(0.05 * sde.diffusion_scale[quiet], min=2 * sde.diffusion_floor)
+    assert (g_hat[quiet] < bound).all(), (g_hat[quiet], bound)
+
+
+# -- rollouts and gradients ----------------------------------------------------------------------
+def squashed_policy(env, hidden=16):
+    low, high = env.action_low, env.action_high
+    net = nn.Sequential(nn.Linear(env.sde.state_dim, hidden), nn.Tanh(), nn.Linear(hidden, env.sde.action_dim), nn.Tanh())
+
+    def act(observation):
+        return low + (high - low) * 0.5 * (net(observation) + 1)
+
+    return TensorDictModule(act, in_keys=["observation"], out_keys=["action"]), net
+
+
+def small_model_env(name="rocket", batch=8, **kwargs):
+    real = make(name, batch_size=batch, seed=0)
+    sde = NeuralSDE(real.system.state_dim, real.system.action_dim, hidden=32, depth=2)
+    return real, SDEModelEnv.from_env(real, sde, seed=3, **kwargs)
+
+
+def objective(td):
+    return td["next", "reward"].sum() - td["next", "unsafe_margin"].square().sum()
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_rollout_gradients_equal_a_hand_written_loop(substeps):
+    real, model = small_model_env(substeps=substeps)
+    policy, net = squashed_policy(model)
+    s0 = real.reset()["observation"]
+    td = model.rollout(12, policy, tensordict=model.reset(TensorDict(observation=s0, batch_size=[8])), auto_reset=False)
+    grads = torch.autograd.grad(objective(td), list(net.parameters()) + list(model.sde.parameters()))
+
+    # the same networks and the same noise, by hand: one draw of (substeps, batch, d) per step
+    sde, spec, g = model.sde, model.safety_spec, torch.Generator().manual_seed(3)
+    s, total, h = s0, 0.0, model.dt / substeps
+    for _ in range(12):
+        a = policy(TensorDict(observation=s, batch_size=[8]))["action"]
+        z = torch.randn(substeps, *s.shape, generator=g)
+        s_next = s
+        for k in range(substeps):
+            s_next = s_next + sde.drift(s_next, a) * h + sde.diffusion(s_next) * z[k] * math.sqrt(h)
+        total = total + spec.reward(s, a).sum() - spec.unsafe_margin(s_next).square().sum()
+        s = s_next
+    hand = torch.autograd.grad(total, list(net.parameters()) + list(model.sde.parameters()))
+    assert all(x.abs().sum() > 0 for x in grads[: len(list(net.parameters()))])
+    for x, y in zip(grads, hand):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("solver", ["euler", "milstein"])
+def test_fused_imagine_equals_env_rollout(solver):
+    real, model = small_model_env(substeps=2, solver=solver)
+    policy, net = squashed_policy(model)
+    s0 = real.reset()["observation"]
+    model.set_seed(9)
+    td = model.rollout(15, policy, tensordict=model.reset(TensorDict(observation=s0, batch_size=[8])), auto_reset=False)
+    g1 = torch.autograd.grad(objective(td), list(net.parameters()))
+    model.set_seed(9)
+    fused = model.imagine(policy, s0, horizon=15)
+    g2 = torch.autograd.grad(objective(fused), list(net.parameters()))
+    for key in ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "cost"), ("next", "unsafe_margin")]:
+        torch.testing.assert_close(fused[key], td[key], rtol=1e-5, atol=1e-5)
+    for x, y in zip(g1, g2):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+
+
+def test_frozen_model_gets_no_gradient_but_policy_does():
+    real, model = small_model_env()
+    policy, net = squashed_policy(model)
+    model.sde.requires_grad_(False)
+    td = model.imagine(policy, real.reset()["observation"], horizon=5)
+    objective(td).backward()
+    assert all(p.grad is None for p in model.sde.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+
+
+def test_model_env_never_done_and_runs_full_length():
+    real, model = small_model_env("sde2d", batch=6)
+    td = model.rollout(150, tensordict=model.reset(), auto_reset=False)
+    assert td.shape == (6, 150) and not td["next", "done"].any()
+    assert model.safety_spec.in_initial(td["observation"][:, 0]).all()
+
+
+def test_model_env_seed_reproduces_and_noise_off_is_deterministic():
+    real, model = small_model_env()
+    policy, _ = squashed_policy(model)
+    s0 = real.reset()["observation"]
+    runs = []
+    for seed in (4, 4, 5):
+        model.set_seed(seed)
+        runs.append(model.imagine(policy, s0, 10)["next", "observation"])
+    assert torch.equal(runs[0], runs[1]) and not torch.equal(runs[0], runs[2])
+    quiet = SDEModelEnv.from_env(real, model.sde, noise=False)
+    assert torch.equal(quiet.imagine(policy, s0, 10)["next", "observation"], quiet.imagine(policy, s0, 10)["next", "observation"])
+
+
+def test_deterministic_mode_has_zero_diffusion_and_finite_loss():
+    sde = NeuralSDE(2, 1, hidden=8, depth=1, deterministic=True)
+    assert sde.diffusion(torch.randn(4, 2)).abs().max() == 0
+    data = TensorDict({"observation": torch.randn(8, 2), "action": torch.randn(8, 1), ("next", "observation"): torch.randn(8, 2)}, [8])
+    assert torch.isfinite(SDEModelLoss(sde, dt=0.1)(data)["loss_model_nll"])
+
+
+@pytest.mark.parametrize("name", ["sde2d", "cartpole", "rocket", "quadrotor"])
+@pytest.mark.parametrize("batch", [None, 4])
+def test_check_env_specs_on_model_env(name, batch):
+    real = make(name, batch_size=batch, seed=0)
+    sde = NeuralSDE(real.system.state_dim, real.system.action_dim, hidden=8, depth=1)
+    check_env_specs(SDEModelEnv.from_env(real, sde, seed=0))
+
+
+# -- the loss ------------------------------------------------------------------------------------
+def test_loss_is_the_exact_gaussian_nll_and_keys_are_configurable():
+    sde = NeuralSDE(3, 2, hidden=8, depth=1)
+    data = TensorDict({"obs": torch.randn(32, 3), "act": torch.randn(32, 2), ("next", "obs"): torch.randn(32, 3)}, [32])
+    loss = SDEModelLoss(sde, dt=0.05)
+    loss.set_keys(observation="obs", action="act", next_observation=("next", "obs"))
+    out = loss(data)
+    mean, std = sde.transition(data["obs"], data["act"], 0.05)
+    expected = -torch.distributions.Normal(mean, std).log_prob(data["next", "obs"]).sum(-1).mean()
+    torch.testing.assert_close(out["loss_model_nll"], expected)
+    assert not out["model_mse"].requires_grad and not out["model_pred_std"].requires_grad
+    out["loss_model_nll"].backward()
+    assert all(p.grad is not None for p in sde.drift_net.parameters())
+
+
+# -- bad input -----------------------------------------------------------------------------------
+def test_bad_inputs_name_the_key_or_shape():
+    sde = NeuralSDE(2, 1, hidden=8, depth=1)
+    loss = SDEModelLoss(sde, dt=0.1)
+    good = TensorDict({"observation": torch.randn(4, 2), "action": torch.randn(4, 1), ("next", "observation"): torch.randn(4, 2)}, [4])
+    with pytest.raises(KeyError, match=r"needs the key 'action' \(action\)"):
+        loss(good.exclude("action"))
+    with pytest.raises(ValueError, match="'observation' has shape \\(4, 3\\)"):
+        loss(good.clone().set("observation", torch.randn(4, 3)))
+    bad = good.clone()
+    bad["next", "observation"][1, 0] = float("nan")
+    with pytest.raises(ValueError, match="'next_observation' holds 1 non-finite"):
+        loss(bad)
+    with pytest.raises(ValueError, match="state holds 1 non-finite"):
+        sde.fit_normalization(bad["next", "observation"], good["action"], good["observation"], 0.1)
+    real, model = small_model_env("sde2d", batch=4)
+    with pytest.raises(ValueError, match="observation has shape \\(4, 5\\)"):
+        model.reset(TensorDict(observation=torch.zeros(4, 5), batch_size=[4]))
+    with pytest.raises(ValueError, match="the SDE models 2 states but the safety spec has 13"):
+        SDEModelEnv(sde, make("rocket").safety_spec, [-1.0], [1.0], 0.1, 10)
+    with pytest.raises(ValueError, match="solver='srk' is not supported"):
+        SDEModelEnv.from_env(real, sde, solver="srk")
+    with pytest.raises(ValueError, match="hidden=0 is invalid"):
+        NeuralSDE(2, 1, hidden=0)
+
+
+def test_fit_model_stops_on_divergence_without_applying_the_bad_step():
+    system = LinearSDE()
+    data = one_step_data(system, 256, torch.Generator().manual_seed(0))
+    data["next", "observation"][:] = data["next", "observation"] * 1e6  # absurd targets
+    sde = NeuralSDE(2, 1, hidden=8, depth=1)
+    loss = SDEModelLoss(sde, dt=system.dt)
+    rb = buffer_of(data)
+    fit_model(loss, rb, steps=1, refit_normalization=True)
+    before = [p.detach().clone() for p in sde.parameters()]
+    sde.diffusion_net[-1].bias.data.fill_(-50.0)  # g -> floor: the NLL explodes
+    snapshot = [p.detach().clone() for p in sde.parameters()]
+    with pytest.raises(TrainingDivergedError, match="model NLL diverged at step 0"):
+        fit_model(loss, rb, steps=5, refit_normalization=False, explode_factor=0.0)
+    assert all(torch.equal(p, q) for p, q in zip(sde.parameters(), snapshot))
+    assert len(before) == len(snapshot)
+    with pytest.raises(ValueError, match="replay buffer is empty"):
+        fit_model(loss, ReplayBuffer(storage=LazyTensorStorage(10)), steps=1)
