@@ -1,4 +1,4 @@
-"""Fit the neural SDE on real transitions from a TorchRL replay buffer."""
+"""Collect real transitions and fit the neural SDE on them from a TorchRL replay buffer."""
 
 from __future__ import annotations
 
@@ -7,11 +7,33 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
+from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
 from sbrl._validation import check_positive_int
 from sbrl.objectives.sde_model_loss import SDEModelLoss
+
+
+def collect_transitions(env: EnvBase, frames: int, policy=None) -> TensorDictBase:
+    """``frames`` real transitions of ``policy`` (``None``: uniformly random actions) through a TorchRL ``Collector``.
+
+    Returns them flattened to one batch dimension, ready for ``ReplayBuffer.extend``.
+
+    Example:
+        >>> from sbrl.envs import make
+        >>> data = collect_transitions(make("sde2d", batch_size=4, seed=0), frames=40)
+        >>> data.shape, data["next", "observation"].shape
+        (torch.Size([40]), torch.Size([40, 2]))
+    """
+    frames = check_positive_int("frames", frames)
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames)
+    try:
+        data = next(iter(collector))
+    finally:
+        collector.shutdown()
+    return data.reshape(-1)
 
 
 class TrainingDivergedError(RuntimeError):
@@ -34,16 +56,18 @@ def fit_model(
     batch_size: int = 256,
     optimizer: torch.optim.Optimizer | None = None,
     lr: float = 1e-3,
-    refit_normalization: bool = True,
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
+    refit_normalization: bool | None = None,
     explode_factor: float = 1e3,
     progress: bool = False,
 ) -> FitResult:
     """Take ``steps`` gradient steps of ``loss`` (an :class:`SDEModelLoss`) on batches from ``buffer``.
 
     Only the model's parameters move (``loss.sde``); pass the trainer's ``optimizer`` to keep its
-    state across calls, or let this create an Adam with ``lr``. With ``refit_normalization`` the
-    model's normalisations are fitted on everything in the buffer first (do this while the data are
-    still few; freeze it later for a stable model).
+    state across calls, or let this create an Adam with ``lr``. The model's normalisations are
+    fitted on everything in the buffer first when ``refit_normalization`` is ``True``, or, by default
+    (``None``), only if they were never fitted (``sde.normalization_fitted``): refitting later moves
+    the function the trained weights compute.
 
     Raises :class:`TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
@@ -56,7 +80,8 @@ def fit_model(
         batch_size: transitions per step.
         optimizer: optimiser over ``loss.sde.parameters()``; default Adam(lr).
         lr: learning rate of the default optimiser.
-        refit_normalization: fit the normalisations on the buffer's content first.
+        scheduler: a learning-rate scheduler of ``optimizer``, stepped after every step.
+        refit_normalization: fit the normalisations on the buffer's content first (see above).
         explode_factor: divergence threshold (see above).
         progress: show a tqdm bar.
 
@@ -77,7 +102,7 @@ def fit_model(
     if len(buffer) == 0:
         raise ValueError("the replay buffer is empty; collect real transitions before fitting the model.")
     sde = loss.sde
-    if refit_normalization:
+    if refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted)):
         everything: TensorDictBase = buffer[:]
         sde.fit_normalization(
             loss._get(everything, "observation"), loss._get(everything, "action"),
@@ -101,6 +126,8 @@ def fit_model(
         optimizer.zero_grad(set_to_none=True)
         value.backward()
         optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
         result.nll.append(v)
         if progress:
             bar.set_postfix(nll=f"{v:.3f}")

@@ -1,8 +1,22 @@
-"""Small statistics helpers for reporting safe rates."""
+"""Small statistics helpers: Gaussian likelihoods and confidence intervals of safe rates."""
 
 from __future__ import annotations
 
 import math
+
+import torch
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Per-coordinate NLL of ``x`` under ``N(mean, std^2)`` (no reduction).
+
+    Example:
+        >>> gaussian_nll(torch.zeros(1), torch.zeros(1), torch.ones(1))
+        tensor([0.9189])
+    """
+    return 0.5 * ((x - mean) / std) ** 2 + std.log() + 0.5 * LOG_2PI
 
 
 def _binom_cdf(k: int, n: int, p: float) -> float:

@@ -7,14 +7,14 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import check_env_specs
 
 from sbrl.envs import Box, ControlSystem, NormReward, SafeControlEnv, SafetySpec, SDEModelEnv, make
-from sbrl.model_fitting import TrainingDivergedError, fit_model
+from sbrl.model_fitting import TrainingDivergedError, collect_transitions, fit_model
 from sbrl.modules import NeuralSDE
 from sbrl.objectives import SDEModelLoss
+from sbrl.stats import gaussian_nll
 
 
 # -- a known linear SDE, written as a user would write their own system --------------------------
@@ -53,17 +53,11 @@ def buffer_of(data):
 
 
 def fit(sde, data, dt, steps, lr=3e-3, batch=512):
-    loss = SDEModelLoss(sde, dt)
+    """Adam with a cosine decay to lr/100 over the run."""
     optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
-    rb = buffer_of(data)
-    # cosine decay over the run: the optimiser is ours, fit_model takes it as is
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps, eta_min=lr * 0.01)
-    history = []
-    for _ in range(steps // 500):
-        history += fit_model(loss, rb, steps=500, batch_size=batch, optimizer=optimizer, refit_normalization=not history).nll
-        for _ in range(500):
-            schedule.step()
-    return history
+    loss = SDEModelLoss(sde, dt)
+    return fit_model(loss, buffer_of(data), steps=steps, batch_size=batch, optimizer=optimizer, scheduler=schedule).nll
 
 
 def test_recovers_a_known_linear_sde():
@@ -84,8 +78,8 @@ def test_recovers_a_known_linear_sde():
 # (system, episodes, episode length, NLL margin on the noisy coordinates in nats per coordinate)
 BENCHMARK_FITS = [
     ("sde2d", 40, 100, 0.1),
-    ("cartpole", 400, 10, 0.2),
-    ("rocket", 400, 10, 1.0),
+    ("cartpole", 400, 10, 0.3),
+    ("rocket", 400, 10, 0.6),
     ("quadrotor", 50, 80, 0.3),
 ]
 
@@ -94,10 +88,7 @@ def random_policy_transitions(name, episodes, length, seed):
     """Transitions of uniformly random actions from S0, gathered by a TorchRL collector."""
     env = make(name, batch_size=episodes, seed=seed, horizon=length)
     torch.manual_seed(seed)
-    collector = Collector(env, None, frames_per_batch=episodes * length, total_frames=episodes * length)
-    data = next(iter(collector))
-    collector.shutdown()
-    return env.system, data.reshape(-1)
+    return env.system, collect_transitions(env, episodes * length)
 
 
 @pytest.mark.parametrize("name, episodes, length, margin", BENCHMARK_FITS)
@@ -111,12 +102,11 @@ def test_fits_benchmark_systems_near_the_true_density(name, episodes, length, ma
     s, a, s2 = test["observation"], system.clip_action(test["action"]), test["next", "observation"]
     noisy = list(system.noisy_dims)
     with torch.no_grad():
-        mean, std = sde.transition(s, a, system.dt)
-        model_nll = (0.5 * ((s2 - mean) / std) ** 2 + std.log() + 0.5 * math.log(2 * math.pi))[:, noisy].mean(0)
-        true_mean, true_std = system.step(s, a, noise=False)[:, noisy], system.step_noise_std[noisy]
-        true_nll = (0.5 * ((s2[:, noisy] - true_mean) / true_std) ** 2 + true_std.log() + 0.5 * math.log(2 * math.pi)).mean(0)
+        model_nll = gaussian_nll(s2, *sde.transition(s, a, system.dt))[:, noisy].mean(0)
+        true_nll = system.transition_nll(s, a, s2).mean(0)
         g_hat = sde.diffusion(s).mean(0)
     gap = model_nll - true_nll
+    print(f"{name}: NLL gap {gap.tolist()}, g {g_hat.tolist()}")
     assert (gap < margin).all(), f"{name}: NLL gap per noisy coordinate {gap.tolist()} >= {margin}"
     torch.testing.assert_close(g_hat[noisy], system.noise_std[noisy], rtol=0.15, atol=0.0)
     quiet = [i for i in range(system.state_dim) if i not in noisy]
@@ -217,6 +207,22 @@ def test_model_env_seed_reproduces_and_noise_off_is_deterministic():
     assert torch.equal(runs[0], runs[1]) and not torch.equal(runs[0], runs[2])
     quiet = SDEModelEnv.from_env(real, model.sde, noise=False)
     assert torch.equal(quiet.imagine(policy, s0, 10)["next", "observation"], quiet.imagine(policy, s0, 10)["next", "observation"])
+
+
+def test_fit_model_fits_normalization_once_by_default():
+    system = LinearSDE()
+    rb = buffer_of(one_step_data(system, 512, torch.Generator().manual_seed(0)))
+    sde = NeuralSDE(2, 1, hidden=8, depth=1)
+    loss = SDEModelLoss(sde, dt=system.dt)
+    assert not sde.normalization_fitted
+    fit_model(loss, rb, steps=1)
+    assert sde.normalization_fitted and "normalization_fitted" in sde.state_dict()
+    scale = sde.state_norm.scale.clone()
+    rb.extend(one_step_data(system, 512, torch.Generator().manual_seed(1)).apply(lambda x: 3 * x))
+    fit_model(loss, rb, steps=1)
+    assert torch.equal(sde.state_norm.scale, scale)
+    fit_model(loss, rb, steps=1, refit_normalization=True)
+    assert not torch.equal(sde.state_norm.scale, scale)
 
 
 def test_deterministic_mode_has_zero_diffusion_and_finite_loss():

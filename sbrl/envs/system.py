@@ -25,6 +25,7 @@ from torch import nn
 
 from sbrl._validation import check_finite, check_last_dim, check_positive_float, check_positive_int
 from sbrl.envs.safety_spec import SafetySpec
+from sbrl.stats import gaussian_nll
 
 
 class ControlSystem(nn.Module):
@@ -99,6 +100,20 @@ class ControlSystem(nn.Module):
     def noisy_dims(self) -> tuple[int, ...]:
         """Coordinates where noise enters."""
         return tuple(int(i) for i in (self.noise_std > 0).nonzero().flatten())
+
+    def transition_nll(self, state: torch.Tensor, action: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
+        """NLL of ``next_state`` under the true one-step density, per noisy coordinate.
+
+        The density is ``N(step(s, a, noise=False), step_noise_std^2)`` on :attr:`noisy_dims`
+        (noise-free coordinates have a degenerate density and are left out): exact when the noise
+        enters once per control step, and the Gaussian of the summed substep noise otherwise (for
+        ``sde2d`` the noise reaching the drift within one step is neglected). Shape
+        ``(*batch, len(noisy_dims))``.
+        """
+        dims = list(self.noisy_dims)
+        mean = self.step(state, action, noise=False)[..., dims]
+        std = self.step_noise_std[dims]
+        return gaussian_nll(next_state[..., dims], mean, std)
 
     def clip_action(self, action: torch.Tensor) -> torch.Tensor:
         """Clip an action to ``[action_low, action_high]``."""

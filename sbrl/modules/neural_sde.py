@@ -83,6 +83,7 @@ class NeuralSDE(nn.Module):
         self.action_norm = Normalizer(action_dim)
         self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
         self.register_buffer("diffusion_scale", torch.ones(state_dim))
+        self.register_buffer("normalization_fitted", torch.tensor(False))
         self.control_affine = bool(control_affine)
         if self.control_affine:
             # f(s, a) = f0(s) + G(s) a: one MLP of s gives f0 and the d x m input matrix G.
@@ -122,6 +123,7 @@ class NeuralSDE(nn.Module):
         increments = (next_states - states).reshape(-1, self.state_dim)
         self.velocity_norm.fit(increments / dt)
         self.diffusion_scale.copy_((increments.std(0) / math.sqrt(dt)).clamp_min(self.diffusion_floor))
+        self.normalization_fitted.fill_(True)
 
     # -- coefficients ----------------------------------------------------------------------------
     def _check(self, state: torch.Tensor, action: torch.Tensor | None = None) -> None:

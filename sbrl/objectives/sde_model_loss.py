@@ -12,9 +12,7 @@ from torchrl.objectives import LossModule
 
 from sbrl._validation import MissingKeyError, check_finite, check_last_dim, check_positive_float
 from sbrl.modules.neural_sde import NeuralSDE
-
-LOG_2PI = math.log(2 * math.pi)
-
+from sbrl.stats import gaussian_nll
 
 class SDEModelLoss(LossModule):
     """Negative log-likelihood of real transitions ``(s, a, s')`` under one Euler–Maruyama step.
@@ -100,7 +98,7 @@ class SDEModelLoss(LossModule):
             unit = self.sde.diffusion_scale * math.sqrt(self.dt)
             nll = 0.5 * (((next_state - mean) / unit) ** 2).sum(-1)
         else:
-            nll = (0.5 * ((next_state - mean) / std) ** 2 + std.log() + 0.5 * LOG_2PI).sum(-1)
+            nll = gaussian_nll(next_state, mean, std).sum(-1)
         return nll, mean, std, next_state
 
     def nll(self, tensordict: TensorDictBase) -> torch.Tensor:
