@@ -1,21 +1,27 @@
 """Roll out every benchmark system under a simple hand-written policy and print its safe rate.
 
-This is the quick check that the install works (``python -m sbrl.demo``); the policies are not
+This is the quick check that the install works (``python -m sbrl.demo``, a Hydra app configured by
+``conf/demo.yaml``); the policies are not
 learned: a slow linear stabiliser for ``sde2d``, zero force for ``cartpole``, zero thrust for
 ``rocket`` and hover thrust for ``quadrotor``.
 """
 
 from __future__ import annotations
 
-import argparse
 import time
+from pathlib import Path
+
+import hydra
 
 import torch
 from tensordict.nn import TensorDictModule
+from omegaconf import DictConfig
 from torch import nn
 
 from sbrl.envs import make
 from sbrl.stats import clopper_pearson
+
+CONFIG_DIR = Path(__file__).resolve().parent / "conf"
 
 
 class ConstantPlusLinear(nn.Module):
@@ -38,12 +44,13 @@ DEMO_POLICIES = {
 }
 
 
-def run_demo(episodes: int = 500, seed: int = 0) -> list[dict]:
+def run_demo(episodes: int = 500, seed: int = 0, systems=None, device="cpu") -> list[dict]:
     """Safe rate (with a 95% Clopper–Pearson interval) and mean return of each demo policy."""
     rows = []
-    for name, (label, gain, offset) in DEMO_POLICIES.items():
-        env = make(name, batch_size=episodes, seed=seed)
-        policy = TensorDictModule(ConstantPlusLinear(gain, offset), in_keys=["observation"], out_keys=["action"])
+    for name in systems or DEMO_POLICIES:
+        label, gain, offset = DEMO_POLICIES[name]
+        env = make(name, batch_size=episodes, seed=seed, device=device)
+        policy = TensorDictModule(ConstantPlusLinear(gain, offset).to(env.device), in_keys=["observation"], out_keys=["action"])
         start = time.perf_counter()
         with torch.no_grad():
             td = env.rollout(env.horizon, policy, break_when_any_done=False)
@@ -73,14 +80,23 @@ def format_table(rows: list[dict], episodes: int) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=500, help="trajectories per system (default 500)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes={args.episodes} must be >= 1")
-    print(format_table(run_demo(args.episodes, args.seed), args.episodes))
+def check_config(cfg) -> None:
+    """Reject impossible demo settings before anything runs."""
+    from sbrl.envs import SYSTEMS
+
+    if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
+        raise ValueError(f"episodes={cfg.episodes!r} is invalid: expected an integer >= 1.")
+    unknown = [name for name in cfg.systems if name not in SYSTEMS]
+    if unknown or len(cfg.systems) == 0:
+        raise ValueError(f"systems={list(cfg.systems)!r}: unknown {unknown}; choose from {', '.join(SYSTEMS)}.")
+    torch.device(cfg.device)  # raises on a malformed device string
+
+
+@hydra.main(version_base=None, config_path=str(CONFIG_DIR), config_name="demo")
+def main(cfg: DictConfig) -> None:
+    check_config(cfg)
+    rows = run_demo(cfg.episodes, cfg.seed, systems=list(cfg.systems), device=cfg.device)
+    print(format_table(rows, cfg.episodes))
 
 
 if __name__ == "__main__":
