@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import hydra
+import hydra.core.hydra_config
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -58,11 +59,35 @@ def run_demo(episodes: int = 500, seed: int = 0, systems=None, device="cpu") -> 
         safe = int((td["next", "cost"].amax(dim=(-2, -1)) == 0).sum())
         low, high = clopper_pearson(safe, episodes)
         ret = td["next", "reward"].sum(dim=(-2, -1))
+        states = torch.cat((td["observation"][:, :1], td["next", "observation"]), dim=1)
         rows.append(
             dict(system=name, policy=label, safe_rate=safe / episodes, ci=(low, high),
-                 ret_mean=float(ret.mean()), ret_std=float(ret.std()), seconds=seconds)
+                 ret_mean=float(ret.mean()), ret_std=float(ret.std()), seconds=seconds,
+                 _states=states, _unsafe=td["next", "cost"].amax(dim=(-2, -1)) > 0, _env=env)
         )
     return rows
+
+
+def save_results(rows: list[dict], out_dir: Path) -> tuple[Path, Path]:
+    """Write ``metrics.json`` and ``trajectories.png`` (trajectories over the unsafe set) to ``out_dir``."""
+    import json
+
+    import matplotlib.pyplot as plt
+
+    from sbrl.plotting import plot_trajectories, save_figure
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+    metrics_path = out_dir / "metrics.json"
+    metrics_path.write_text(json.dumps(metrics, indent=2))
+    fig, axes = plt.subplots(1, len(rows), figsize=(4 * len(rows), 3.6), squeeze=False)
+    for ax, r in zip(axes[0], rows):
+        system = r["_env"].system
+        plot_trajectories(
+            ax, r["_states"], r["_unsafe"], system.safety_spec.unsafe_set, dims=(0, 1),
+            names=system.state_names[:2], title=f"{r['system']}: {r['policy']}\nsafe {100 * r['safe_rate']:.1f}%",
+        )
+    return metrics_path, save_figure(fig, out_dir / "trajectories.png")
 
 
 def format_table(rows: list[dict], episodes: int) -> str:
@@ -97,6 +122,9 @@ def main(cfg: DictConfig) -> None:
     check_config(cfg)
     rows = run_demo(cfg.episodes, cfg.seed, systems=list(cfg.systems), device=cfg.device)
     print(format_table(rows, cfg.episodes))
+    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    metrics, picture = save_results(rows, out_dir)
+    print(f"saved {metrics} and {picture}")
 
 
 if __name__ == "__main__":

@@ -34,3 +34,29 @@ def test_demo_rows_match_the_spec_facts():
 def test_impossible_config_is_rejected_before_running(override, message):
     with pytest.raises(ValueError, match=message):
         check_config(demo_config(override))
+
+
+def test_results_are_saved_as_metrics_and_png(tmp_path):
+    import json
+
+    rows = run_demo(episodes=20, seed=0, systems=["sde2d", "cartpole"])
+    from sbrl.demo import save_results
+
+    metrics, picture = save_results(rows, tmp_path / "out")
+    saved = json.loads(metrics.read_text())
+    assert [m["system"] for m in saved] == ["sde2d", "cartpole"] and "safe_rate" in saved[0]
+    assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and picture.stat().st_size > 10_000
+
+
+def test_draw_set_draws_the_unsafe_parts_on_the_plotted_plane():
+    import matplotlib.pyplot as plt
+
+    from sbrl.envs import make_system
+    from sbrl.plotting import draw_set
+
+    fig, ax = plt.subplots()
+    assert draw_set(ax, make_system("sde2d").safety_spec.unsafe_set, (0, 1)) == [pytest.approx((-1.0, 0.0, 1.2, 1.7))]
+    assert draw_set(ax, make_system("quadrotor").safety_spec.unsafe_set, (0, 1)) == [pytest.approx((-5.5, -3.5, -5.0, -3.0))]
+    assert draw_set(ax, make_system("cartpole").safety_spec.unsafe_set, (0, 1)) == [(-3.0, -0.75, None, None)]
+    assert len(ax.patches) == 3
+    plt.close(fig)

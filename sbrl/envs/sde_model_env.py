@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -81,7 +83,9 @@ class SDEModelEnv(ModelBasedEnvBase):
         if solver not in SOLVERS:
             raise ValueError(f"solver={solver!r} is not supported; choose one of {SOLVERS}.")
         super().__init__(sde, device=device, batch_size=normalize_batch_size(batch_size))
-        self.safety_spec = safety_spec.to(self.device)
+        # a spec shared with a real env on another device is copied, not moved under that env's feet
+        spec_device = next(iter(safety_spec.buffers()), torch.empty(0)).device
+        self.safety_spec = safety_spec if spec_device == self.device else copy.deepcopy(safety_spec).to(self.device)
         self.dt = check_positive_float("dt", dt)
         self.horizon = check_positive_int("horizon", horizon)
         self.substeps = check_positive_int("substeps", substeps)
