@@ -204,3 +204,12 @@ def test_all_systems_are_registered():
     assert set(sbrl.envs.SYSTEMS) == set(SYSTEM_NAMES) == set(GYM_IDS)
     for env_id in GYM_IDS.values():
         assert env_id in gymnasium.registry
+
+
+def test_global_seed_reproduces_envs_built_without_a_seed():
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(5)
+        env = make("cartpole", batch_size=16)
+        runs.append(env.rollout(30, fixed_policy(env), break_when_any_done=False)["next", "observation"])
+    assert torch.equal(runs[0], runs[1])

@@ -20,6 +20,18 @@ def safety_output_specs(state_dim: int, batch_size: torch.Size, device) -> dict:
     )
 
 
+def seed_generator(rng: torch.Generator, seed: int | None) -> None:
+    """Seed ``rng`` with ``seed``, or with a draw from torch's global generator when ``None``
+    (so that ``torch.manual_seed`` still makes a run reproducible)."""
+    rng.manual_seed(int(torch.empty((), dtype=torch.int64).random_()) if seed is None else int(seed))
+
+
+def safety_entries(spec, state: torch.Tensor) -> dict:
+    """``cost`` (1.0 inside Su) and ``unsafe_margin`` of ``state``, each of shape ``(*batch, 1)``."""
+    margin = spec.unsafe_margin(state).unsqueeze(-1)
+    return {"cost": (margin >= 0).to(state.dtype), "unsafe_margin": margin}
+
+
 class SafeControlEnv(EnvBase):
     """``batch_size`` independent copies of a benchmark system in one tensor, as a TorchRL env.
 
@@ -73,9 +85,7 @@ class SafeControlEnv(EnvBase):
         self.system = system.to(self.device)
         self.noise = bool(noise)
         self.rng = torch.Generator(device=self.device)
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_())
-        self.set_seed(seed)
+        seed_generator(self.rng, seed)
         self._make_specs()
 
     # -- specs -----------------------------------------------------------------------------------
@@ -111,10 +121,6 @@ class SafeControlEnv(EnvBase):
         return self.system.horizon
 
     # -- dynamics --------------------------------------------------------------------------------
-    def _safety_entries(self, state: torch.Tensor) -> dict:
-        margin = self.safety_spec.unsafe_margin(state).unsqueeze(-1)
-        return {"cost": (margin >= 0).to(torch.float32), "unsafe_margin": margin}
-
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("observation")
         action = tensordict.get("action")
@@ -125,7 +131,7 @@ class SafeControlEnv(EnvBase):
             {
                 "observation": next_state,
                 "reward": self.safety_spec.reward(state, self.system.clip_action(action)).unsqueeze(-1),
-                **self._safety_entries(next_state),
+                **safety_entries(self.safety_spec, next_state),
                 "step_count": step_count,
                 "done": truncated.clone(),
                 "terminated": torch.zeros_like(truncated),
@@ -137,19 +143,19 @@ class SafeControlEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         shape = tensordict.batch_size if tensordict is not None else self.batch_size
-        n = shape.numel()
-        state = self.safety_spec.sample_initial(n, self.rng).reshape(*shape, self.system.state_dim)
         if kwargs.get("set_state") and tensordict is not None and "observation" in tensordict.keys():
             given = tensordict.get("observation")
             check_last_dim("observation", given, self.system.state_dim)
             check_finite("observation", given)
-            state = given.to(self.device, torch.float32).expand_as(state).clone()
+            state = given.to(self.device, torch.float32).expand(*shape, self.system.state_dim).clone()
+        else:
+            state = self.safety_spec.sample_initial(shape.numel(), self.rng).reshape(*shape, self.system.state_dim)
         step_count = torch.zeros(*shape, 1, dtype=torch.int64, device=self.device)
         done = torch.zeros(*shape, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {
                 "observation": state,
-                **self._safety_entries(state),
+                **safety_entries(self.safety_spec, state),
                 "step_count": step_count,
                 "done": done,
                 "terminated": done.clone(),
@@ -160,6 +166,4 @@ class SafeControlEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_())
-        self.rng.manual_seed(int(seed))
+        seed_generator(self.rng, seed)

@@ -10,7 +10,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from sbrl._validation import check_finite, check_last_dim, check_positive_float, check_positive_int, normalize_batch_size
-from sbrl.envs.safe_control_env import SafeControlEnv, safety_output_specs
+from sbrl.envs.safe_control_env import SafeControlEnv, safety_entries, safety_output_specs, seed_generator
 from sbrl.envs.safety_spec import SafetySpec
 from sbrl.modules.neural_sde import SOLVERS, NeuralSDE
 
@@ -98,7 +98,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
         self.rng = torch.Generator(device=self.device)
-        self.rng.manual_seed(int(torch.empty((), dtype=torch.int64).random_()) if seed is None else int(seed))
+        seed_generator(self.rng, seed)
         self._make_specs()
 
     @classmethod
@@ -140,12 +140,10 @@ class SDEModelEnv(ModelBasedEnvBase):
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 
     def _outputs(self, state, action, next_state) -> dict:
-        margin = self.safety_spec.unsafe_margin(next_state).unsqueeze(-1)
         return {
             "observation": next_state,
             "reward": self.safety_spec.reward(state, action).unsqueeze(-1),
-            "cost": (margin >= 0).to(next_state.dtype),
-            "unsafe_margin": margin,
+            **safety_entries(self.safety_spec, next_state),
         }
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -170,17 +168,15 @@ class SDEModelEnv(ModelBasedEnvBase):
         else:
             shape = tensordict.batch_size if tensordict is not None and tensordict.batch_dims else self.batch_size
             state = self.safety_spec.sample_initial(shape.numel(), self.rng).reshape(*shape, self.sde.state_dim)
-        margin = self.safety_spec.unsafe_margin(state).unsqueeze(-1)
         done = torch.zeros(*shape, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
-            {"observation": state, "cost": (margin >= 0).to(state.dtype), "unsafe_margin": margin,
-             "done": done, "terminated": done.clone()},
+            {"observation": state, **safety_entries(self.safety_spec, state), "done": done, "terminated": done.clone()},
             batch_size=shape,
             device=self.device,
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        self.rng.manual_seed(int(torch.empty((), dtype=torch.int64).random_()) if seed is None else int(seed))
+        seed_generator(self.rng, seed)
 
     # -- the fused closed-loop rollout ---------------------------------------------------------
     def imagine(self, policy, initial_state: torch.Tensor, horizon: int | None = None) -> TensorDict:
