@@ -196,6 +196,15 @@ def test_model_env_never_done_and_runs_full_length():
     assert model.safety_spec.in_initial(td["observation"][:, 0]).all()
 
 
+def test_unbatched_model_env_takes_any_batch_of_start_states():
+    real = make("sde2d", batch_size=4, seed=0)
+    model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=8, depth=1), seed=0, batch_size=None)
+    start = TensorDict(observation=torch.zeros(3, 7, 2), batch_size=[3, 7])
+    assert model.rollout(5, tensordict=model.reset(start), auto_reset=False).shape == (3, 7, 5)
+    fused = model.imagine(lambda td: td.set("action", torch.zeros(*td.batch_size, 1)), torch.zeros(16, 2), 4)
+    assert fused.shape == (16, 4) and fused["next", "observation"].shape == (16, 4, 2)
+
+
 def test_model_env_seed_reproduces_and_noise_off_is_deterministic():
     real, model = small_model_env()
     policy, _ = squashed_policy(model)
@@ -298,3 +307,17 @@ def test_fit_model_stops_on_divergence_without_applying_the_bad_step():
     assert len(before) == len(snapshot)
     with pytest.raises(ValueError, match="replay buffer is empty"):
         fit_model(loss, ReplayBuffer(storage=LazyTensorStorage(10)), steps=1)
+
+
+def test_state_dict_round_trip_with_weights_only_carries_normalisation(tmp_path):
+    system = LinearSDE()
+    data = one_step_data(system, 512, torch.Generator().manual_seed(0))
+    sde = NeuralSDE(2, 1, hidden=8, depth=1)
+    fit_model(SDEModelLoss(sde, dt=system.dt), buffer_of(data), steps=5)
+    torch.save(sde.state_dict(), tmp_path / "model.pt")
+    restored = NeuralSDE(2, 1, hidden=8, depth=1)
+    restored.load_state_dict(torch.load(tmp_path / "model.pt", weights_only=True))
+    s, a = data["observation"][:8], data["action"][:8]
+    assert bool(restored.normalization_fitted)
+    for x, y in zip(sde.transition(s, a, 0.1), restored.transition(s, a, 0.1)):
+        assert torch.equal(x, y)

@@ -40,7 +40,9 @@ class SDEModelEnv(ModelBasedEnvBase):
         action_low, action_high (tensor-like): the action bounds.
         dt (float): control interval.
         horizon (int): default rollout length of :meth:`imagine`.
-        batch_size (int or sequence, optional): copies sampled by a reset without states.
+        batch_size (int or sequence, optional): copies sampled by a reset without states. TorchRL
+            then expects every input tensordict to have this batch size; leave it ``None`` for a
+            model env that takes any batch (the batch of the start states given to ``reset``).
         device: where the model runs. Default ``"cpu"``.
         seed (int, optional): seed of the noise and S0 generator.
         substeps (int): solver steps per control interval. Default 1.
