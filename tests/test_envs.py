@@ -213,3 +213,13 @@ def test_global_seed_reproduces_envs_built_without_a_seed():
         env = make("cartpole", batch_size=16)
         runs.append(env.rollout(30, fixed_policy(env), break_when_any_done=False)["next", "observation"])
     assert torch.equal(runs[0], runs[1])
+
+
+@pytest.mark.parametrize("name", ["rocket", "quadrotor"])
+def test_quaternion_stays_unit_norm(name):
+    env = make(name, batch_size=64, seed=0)
+    torch.manual_seed(0)
+    td = env.rollout(env.horizon, break_when_any_done=False)  # uniformly random actions: tumbling
+    q = td["next", "observation"][..., 6:10]
+    torch.testing.assert_close(q.norm(dim=-1), torch.ones(q.shape[:-1]), atol=1e-6, rtol=0)
+    assert td["next", "observation"][..., 10:13].abs().max() > 1.0  # it really rotated
