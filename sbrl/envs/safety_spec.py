@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from sbrl._validation import check_last_dim, check_positive_int
-from sbrl.envs.sets import StateSet
+from sbrl.envs.sets import Product, StateSet
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -104,11 +104,10 @@ class SafetySpec(nn.Module):
     def sample_unsafe(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``n`` states drawn from Su: constrained coordinates uniform in Su, the others from S."""
         fill = self.sample_state_space(n, generator)
-        sets = getattr(self.unsafe_set, "members", None)
-        if sets is None:
-            fill[:, list(self.unsafe_set.dims)] = self.unsafe_set.sample(n, generator)
-            return fill
-        return self.unsafe_set.sample(n, generator, fill=fill)
+        if isinstance(self.unsafe_set, Product):
+            return self.unsafe_set.sample(n, generator, fill=fill)
+        fill[:, list(self.unsafe_set.dims)] = self.unsafe_set.sample(n, generator)
+        return fill
 
     def in_initial(self, states: torch.Tensor) -> torch.Tensor:
         """Boolean mask: which states lie in S0."""
