@@ -105,8 +105,8 @@ def fit_model(
     if refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted)):
         everything: TensorDictBase = buffer[:]
         sde.fit_normalization(
-            loss._get(everything, "observation"), loss._get(everything, "action"),
-            loss._get(everything, "next_observation"), loss.dt,
+            loss.get_input(everything, "observation"), loss.get_input(everything, "action"),
+            loss.get_input(everything, "next_observation"), loss.dt,
         )
     if optimizer is None:
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)

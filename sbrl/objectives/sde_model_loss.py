@@ -14,6 +14,7 @@ from sbrl._validation import MissingKeyError, check_finite, check_last_dim, chec
 from sbrl.modules.neural_sde import NeuralSDE
 from sbrl.stats import gaussian_nll
 
+
 class SDEModelLoss(LossModule):
     """Negative log-likelihood of real transitions ``(s, a, s')`` under one Euler–Maruyama step.
 
@@ -75,7 +76,8 @@ class SDEModelLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
-    def _get(self, tensordict: TensorDictBase, field: str) -> torch.Tensor:
+    def get_input(self, tensordict: TensorDictBase, field: str) -> torch.Tensor:
+        """The input ``field`` (a name of :class:`_AcceptedKeys`) under its configured key; a clear error if absent."""
         key = getattr(self.tensor_keys, field)
         value = tensordict.get(key, None)
         if value is None:
@@ -86,7 +88,7 @@ class SDEModelLoss(LossModule):
         return value
 
     def _terms(self, tensordict: TensorDictBase):
-        state, action, next_state = (self._get(tensordict, k) for k in ("observation", "action", "next_observation"))
+        state, action, next_state = (self.get_input(tensordict, k) for k in ("observation", "action", "next_observation"))
         d = self.sde.state_dim
         for name, value in (("observation", state), ("next_observation", next_state)):
             check_last_dim(f"SDEModelLoss input {name!r}", value, d)
