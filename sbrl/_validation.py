@@ -58,6 +58,25 @@ def check_positive_int(name: str, value, allow_zero: bool = False) -> int:
     return int(value)
 
 
+def check_bool(name: str, value) -> bool:
+    """Return ``value`` if it is a ``bool``; raise ``TypeError`` for anything else (``0.1`` is no switch).
+
+    Example:
+        >>> check_bool("process_noise", False)
+        False
+        >>> check_bool("process_noise", 0.1)
+        Traceback (most recent call last):
+        ...
+        TypeError: process_noise=0.1 is invalid: expected True or False (a switch), got a float. ...
+    """
+    if not isinstance(value, bool):
+        raise TypeError(
+            f"{name}={value!r} is invalid: expected True or False (a switch), got a "
+            f"{type(value).__name__}. A noise level or coefficient goes to the system's own parameter."
+        )
+    return value
+
+
 def check_positive_float(name: str, value) -> float:
     """Return ``value`` as a float, raising ``ValueError`` unless it is a finite number > 0."""
     try:
@@ -70,29 +89,55 @@ def check_positive_float(name: str, value) -> float:
 
 
 def normalize_batch_size(batch_size) -> torch.Size:
-    """Turn ``None``, an int or a sequence of ints into a ``torch.Size``; reject negatives.
+    """Turn ``None``, an int or a sequence of ints into a ``torch.Size``; reject negatives and zeros.
+
+    An empty batch (a zero dimension) is rejected up front: it has nothing to simulate, and TorchRL's
+    samplers and rollouts are not written for it.
 
     Example:
         >>> normalize_batch_size(4)
         torch.Size([4])
         >>> normalize_batch_size(None)
         torch.Size([])
-        >>> normalize_batch_size(-1)
+        >>> normalize_batch_size(0)
         Traceback (most recent call last):
         ...
-        ValueError: batch_size=-1 is invalid: expected None, a non-negative int or a sequence of them, ...
+        ValueError: batch_size=0 is invalid: expected None, a positive int or a sequence of them, ...
     """
     if batch_size is None:
         return torch.Size([])
     dims = [batch_size] if isinstance(batch_size, int) else batch_size
     if isinstance(dims, Iterable):
         dims = list(dims)
-        if all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dims):
+        if all(isinstance(d, int) and not isinstance(d, bool) and d >= 1 for d in dims):
             return torch.Size(dims)
     raise ValueError(
-        f"batch_size={batch_size!r} is invalid: expected None, a non-negative int or a sequence "
-        "of them, e.g. batch_size=1024 or batch_size=(8, 128)."
+        f"batch_size={batch_size!r} is invalid: expected None, a positive int or a sequence "
+        "of them, e.g. batch_size=1024 or batch_size=(8, 128); an empty batch (a zero dimension) "
+        "has nothing to simulate."
     )
+
+
+def as_real_tensor(name: str, value: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Cast an integer or floating ``value`` to ``dtype``; raise ``TypeError`` for bool or complex.
+
+    Integer actions (``torch.tensor([[1]])``) are cast, as Gymnasium's ``np.asarray(a, float32)``
+    does; a bool or complex tensor is almost certainly a bug and is rejected.
+
+    Example:
+        >>> as_real_tensor("action", torch.tensor([[2]]))
+        tensor([[2.]])
+        >>> as_real_tensor("action", torch.tensor([[True]]))
+        Traceback (most recent call last):
+        ...
+        TypeError: action has dtype torch.bool; expected a real number type (float or integer, cast to torch.float32). ...
+    """
+    if value.dtype == torch.bool or value.is_complex():
+        raise TypeError(
+            f"{name} has dtype {value.dtype}; expected a real number type (float or integer, cast to "
+            f"{dtype}). Convert it with .float() if the values are meant as numbers."
+        )
+    return value if value.dtype == dtype else value.to(dtype)
 
 
 class MissingKeyError(KeyError):

@@ -112,7 +112,7 @@ def test_reset_to_given_states_and_partial_reset():
 
 
 def test_out_of_bound_actions_are_clipped_in_both_interfaces(system_name):
-    env = make(system_name, batch_size=1, seed=0, noise=False)
+    env = make(system_name, batch_size=1, seed=0, process_noise=False)
     system = env.system
     td = env.reset()
     huge = torch.full((1, system.action_dim), 1e3)
@@ -120,15 +120,15 @@ def test_out_of_bound_actions_are_clipped_in_both_interfaces(system_name):
     at_bound = env.step(td.clone().set("action", system.action_high.unsqueeze(0)))["next", "observation"]
     assert torch.equal(stepped, at_bound)
 
-    genv = sbrl.envs.SafeControlGymEnv(system_name, noise=False)
+    genv = sbrl.envs.SafeControlGymEnv(system_name, process_noise=False)
     genv.reset(seed=0, options={"state": td["observation"][0].numpy()})
     obs, *_ = genv.step(np.full(system.action_dim, 1e3, dtype=np.float32))
     np.testing.assert_array_equal(obs, at_bound[0].numpy())
 
 
 def test_gym_and_torchrl_share_the_dynamics(system_name):
-    env = make(system_name, batch_size=1, seed=0, noise=False)
-    genv = gymnasium.make(GYM_IDS[system_name], noise=False).unwrapped
+    env = make(system_name, batch_size=1, seed=0, process_noise=False)
+    genv = gymnasium.make(GYM_IDS[system_name], process_noise=False).unwrapped
     obs, _ = genv.reset(seed=0)
     td = env.reset(TensorDict({"observation": torch.from_numpy(obs).unsqueeze(0)}, batch_size=[1]), set_state=True)
     policy = fixed_policy(env)
@@ -192,7 +192,7 @@ def test_unknown_names_and_bad_sizes():
         make("pendulum")
     with pytest.raises(ValueError, match="batch_size=-3 is invalid"):
         make("sde2d", batch_size=-3)
-    with pytest.raises(ValueError, match=r"unknown override\(s\) \['noize'\]"):
+    with pytest.raises(TypeError, match=r"unknown override\(s\) \[.noize.\]"):
         make("sde2d", noize=0.1)
     with pytest.raises(ValueError, match="dt=-0.1 is invalid"):
         make("cartpole", dt=-0.1)

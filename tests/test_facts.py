@@ -100,7 +100,7 @@ def test_fact9_per_step_noise_std(name, r_std, v_std):
 def test_fact10_noise_off_same_seed_is_bitwise_identical(system_name):
     runs = []
     for _ in range(2):
-        env = make(system_name, batch_size=16, seed=3, noise=False)
+        env = make(system_name, batch_size=16, seed=3, process_noise=False)
         runs.append(env.rollout(30, fixed_policy(env), break_when_any_done=False))
     a, b = runs
     assert torch.equal(a["next", "observation"], b["next", "observation"])

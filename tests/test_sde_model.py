@@ -214,7 +214,7 @@ def test_model_env_seed_reproduces_and_noise_off_is_deterministic():
         model.set_seed(seed)
         runs.append(model.imagine(policy, s0, 10)["next", "observation"])
     assert torch.equal(runs[0], runs[1]) and not torch.equal(runs[0], runs[2])
-    quiet = SDEModelEnv.from_env(real, model.sde, noise=False)
+    quiet = SDEModelEnv.from_env(real, model.sde, process_noise=False)
     assert torch.equal(quiet.imagine(policy, s0, 10)["next", "observation"], quiet.imagine(policy, s0, 10)["next", "observation"])
 
 

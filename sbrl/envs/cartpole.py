@@ -6,6 +6,7 @@ import math
 
 import torch
 
+from sbrl._validation import check_bool
 from sbrl.envs.safety_spec import NormReward, SafetySpec
 from sbrl.envs.sets import Box, Point, Product
 from sbrl.envs.system import ControlSystem
@@ -66,7 +67,7 @@ class Cartpole(ControlSystem):
             safety_spec=spec,
             state_names=("x", "theta", "x_dot", "theta_dot"),
         )
-        self.paper_code_dynamics = bool(paper_code_dynamics)
+        self.paper_code_dynamics = check_bool("paper_code_dynamics", paper_code_dynamics)
 
     def dynamics(self, state, action):
         theta, x_dot, theta_dot = state[..., 1], state[..., 2], state[..., 3]

@@ -2,8 +2,16 @@
 
 The physics is the same :class:`~sbrl.envs.system.ControlSystem` the TorchRL env steps (one
 implementation of each system). ``info["cost"]`` is 1.0 when the reached state lies in Su and
-``info["unsafe_margin"]`` its signed margin. Out-of-bound actions are clipped, as in the TorchRL env.
+``info["unsafe_margin"]`` its signed margin (both NumPy float32 scalars). Out-of-bound actions are clipped and integer actions
+cast to float32, as in the TorchRL env; bool or complex actions raise ``TypeError`` in both.
 ``reset(options={"state": s})`` starts from a given state.
+
+TorchRL's own wrapper takes these ids too: ``torchrl.envs.GymEnv("sbrl/Rocket-v0")`` (an unknown
+keyword argument is a ``TypeError``, so the wrapper's ``frameskip`` probe falls back as it expects).
+Its ``info`` entries reach the TorchRL side through an info-dict reader::
+
+    from torchrl.envs.libs.gym import default_info_dict_reader
+    env = GymEnv("sbrl/Rocket-v0").set_info_dict_reader(default_info_dict_reader(["cost", "unsafe_margin"]))
 """
 
 from __future__ import annotations
@@ -12,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sbrl._validation import check_finite
+from sbrl._validation import as_real_tensor, check_bool, check_finite
 
 GYM_IDS = {
     "sde2d": "sbrl/SDE2D-v0",
@@ -27,25 +35,25 @@ class SafeControlGymEnv(gym.Env):
 
     Args:
         system (str): the system name (see :data:`sbrl.envs.SYSTEMS`).
-        noise (bool): process noise on (default) or off.
-        **overrides: constructor arguments of the system.
+        process_noise (bool): the switch: process noise on (default) or off.
+        **overrides: constructor arguments of the system (noise levels among them, e.g. ``noise=0.1``).
 
     Example:
         >>> import gymnasium, sbrl
         >>> env = gymnasium.make("sbrl/SDE2D-v0")
         >>> obs, info = env.reset(seed=0)
         >>> obs, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
-        >>> obs.shape, info["cost"]
+        >>> obs.shape, float(info["cost"])
         ((2,), 0.0)
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, system: str = "sde2d", noise: bool = True, **overrides):
+    def __init__(self, system: str = "sde2d", process_noise: bool = True, **overrides):
         from sbrl.envs.registry import make_system
 
         self.system = make_system(system, **overrides)
-        self.noise = bool(noise)
+        self.process_noise = check_bool("process_noise", process_noise)
         sys = self.system
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(sys.state_dim,), dtype=np.float32)
         self.action_space = gym.spaces.Box(
@@ -57,16 +65,17 @@ class SafeControlGymEnv(gym.Env):
         self._t = 0
 
     def _as_tensor(self, name: str, value, size: int) -> torch.Tensor:
-        array = np.asarray(value, dtype=np.float32)
+        array = np.asarray(value)
         if array.shape != (size,):
             raise ValueError(f"{name} has shape {array.shape}, expected ({size},).")
-        tensor = torch.from_numpy(array.copy()).unsqueeze(0)
+        tensor = as_real_tensor(name, torch.as_tensor(array.copy())).unsqueeze(0)
         check_finite(name, tensor)
         return tensor
 
     def _info(self) -> dict:
-        margin = float(self.system.safety_spec.unsafe_margin(self._state)[0])
-        return {"cost": float(margin >= 0), "unsafe_margin": margin}
+        # NumPy float32 scalars (not Python floats): TorchRL's info-dict readers read their dtype.
+        margin = np.float32(self.system.safety_spec.unsafe_margin(self._state)[0])
+        return {"cost": np.float32(margin >= 0), "unsafe_margin": margin}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -84,7 +93,7 @@ class SafeControlGymEnv(gym.Env):
             raise RuntimeError("call reset() before step().")
         action = self._as_tensor("action", action, self.system.action_dim)
         reward = float(self.system.safety_spec.reward(self._state, self.system.clip_action(action))[0])
-        self._state = self.system.step(self._state, action, generator=self._rng, noise=self.noise)
+        self._state = self.system.step(self._state, action, generator=self._rng, noise=self.process_noise)
         self._t += 1
         truncated = self._t >= self.system.horizon
         return self._state[0].numpy().copy(), reward, False, truncated, self._info()

@@ -7,7 +7,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from sbrl._validation import check_finite, check_last_dim, normalize_batch_size
+from sbrl._validation import as_real_tensor, check_bool, check_finite, check_last_dim, normalize_batch_size
 from sbrl.envs.system import ControlSystem
 
 
@@ -38,7 +38,8 @@ class SafeControlEnv(EnvBase):
     Contract:
 
     * keys: ``observation`` (the full state, float32), ``action`` (``Bounded`` spec; out-of-bound
-      actions are **clipped** to the bounds, never rejected), ``reward`` = r(s_t, a_t) (the known
+      actions are **clipped** to the bounds, never rejected; integer actions are cast to float32,
+      bool or complex ones raise ``TypeError``), ``reward`` = r(s_t, a_t) (the known
       reward of the state the step starts from), ``cost`` (1.0 when the state the step reaches lies
       in Su), ``unsafe_margin`` (signed margin of that state, positive inside Su), ``step_count`` and
       ``done``/``terminated``/``truncated``. Entering Su does not end an episode; every copy is
@@ -51,12 +52,14 @@ class SafeControlEnv(EnvBase):
 
     Args:
         system (ControlSystem): the physics and safety spec.
-        batch_size (int or sequence of int, optional): number of copies; ``None`` for one unbatched
-            copy.
+        batch_size (int or sequence of int, optional): number of copies (each >= 1; an empty batch
+            is rejected); ``None`` for one unbatched copy.
         device (str or torch.device): where the state lives. Default ``"cpu"``.
         seed (int, optional): seed of the noise and S0 generator. ``None`` draws one from torch's
             global generator (so ``torch.manual_seed`` still makes a run reproducible).
-        noise (bool): ``False`` switches the process noise off. Default ``True``.
+        process_noise (bool): ``False`` switches the process noise off (a switch, not a level: the
+            noise level is the system's own parameter, e.g. ``make("sde2d", noise=0.1)``). Default
+            ``True``.
 
     Example:
         >>> from sbrl.envs import make
@@ -76,14 +79,14 @@ class SafeControlEnv(EnvBase):
         batch_size=None,
         device="cpu",
         seed: int | None = None,
-        noise: bool = True,
+        process_noise: bool = True,
     ):
         if not isinstance(system, ControlSystem):
             raise TypeError(f"system must be a ControlSystem, got {type(system).__name__}.")
         batch_size = normalize_batch_size(batch_size)
         super().__init__(device=device, batch_size=batch_size)
         self.system = system.to(self.device)
-        self.noise = bool(noise)
+        self.process_noise = check_bool("process_noise", process_noise)
         self.rng = torch.Generator(device=self.device)
         seed_generator(self.rng, seed)
         self._make_specs()
@@ -123,8 +126,8 @@ class SafeControlEnv(EnvBase):
     # -- dynamics --------------------------------------------------------------------------------
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("observation")
-        action = tensordict.get("action")
-        next_state = self.system.step(state, action, generator=self.rng, noise=self.noise)
+        action = as_real_tensor("action", tensordict.get("action"), state.dtype)
+        next_state = self.system.step(state, action, generator=self.rng, noise=self.process_noise)
         step_count = tensordict.get("step_count") + 1
         truncated = step_count >= self.horizon
         return TensorDict(

@@ -9,7 +9,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from sbrl._validation import check_finite, check_last_dim, check_positive_float, check_positive_int, normalize_batch_size
+from sbrl._validation import as_real_tensor, check_bool, check_finite, check_last_dim, check_positive_float, check_positive_int, normalize_batch_size
 from sbrl.envs.safe_control_env import SafeControlEnv, safety_entries, safety_output_specs, seed_generator
 from sbrl.envs.safety_spec import SafetySpec
 from sbrl.modules.neural_sde import SOLVERS, NeuralSDE
@@ -47,7 +47,8 @@ class SDEModelEnv(ModelBasedEnvBase):
         seed (int, optional): seed of the noise and S0 generator.
         substeps (int): solver steps per control interval. Default 1.
         solver (str): ``"euler"`` (Euler–Maruyama, default) or ``"milstein"``.
-        noise (bool): sample the diffusion (default) or roll out the drift only.
+        process_noise (bool): sample the diffusion (default) or roll out the drift only (the same
+            switch as the real env's).
 
     Example:
         >>> from sbrl.envs import make
@@ -72,7 +73,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         seed: int | None = None,
         substeps: int = 1,
         solver: str = "euler",
-        noise: bool = True,
+        process_noise: bool = True,
     ):
         if not isinstance(sde, NeuralSDE):
             raise TypeError(f"sde must be a sbrl.modules.NeuralSDE, got {type(sde).__name__}.")
@@ -92,7 +93,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         self.horizon = check_positive_int("horizon", horizon)
         self.substeps = check_positive_int("substeps", substeps)
         self.solver = solver
-        self.noise = bool(noise)
+        self.process_noise = check_bool("process_noise", process_noise)
         low = torch.as_tensor(action_low, dtype=torch.float32, device=self.device).reshape(-1)
         high = torch.as_tensor(action_high, dtype=torch.float32, device=self.device).reshape(-1)
         if low.numel() != sde.action_dim or high.numel() != sde.action_dim:
@@ -133,11 +134,12 @@ class SDEModelEnv(ModelBasedEnvBase):
     def _draw_noise(self, state: torch.Tensor) -> torch.Tensor:
         """Standard normals for one step, ``(substeps, *batch, state_dim)``; zeros with noise off."""
         shape = (self.substeps, *state.shape)
-        if not self.noise:
+        if not self.process_noise:
             return torch.zeros(shape, device=state.device, dtype=state.dtype)
         return torch.randn(shape, generator=self.rng, device=state.device, dtype=state.dtype)
 
     def _clip(self, action: torch.Tensor) -> torch.Tensor:
+        action = as_real_tensor("action", action)
         check_last_dim("action", action, self.sde.action_dim)
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
 

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from sbrl._validation import check_finite, check_last_dim, check_positive_float, check_positive_int
+from sbrl._validation import as_real_tensor, check_finite, check_last_dim, check_positive_float, check_positive_int
 from sbrl.envs.safety_spec import SafetySpec
 from sbrl.stats import gaussian_nll
 
@@ -142,10 +142,12 @@ class ControlSystem(nn.Module):
 
         Args:
             state: ``(*batch, state_dim)``.
-            action: ``(*batch, action_dim)``.
+            action: ``(*batch, action_dim)``; an integer tensor is cast to the state's dtype, a bool
+                or complex one raises ``TypeError``.
             generator: the source of the noise (``None``: torch's global generator).
             noise: ``False`` gives the deterministic (noise-free) step.
         """
+        action = as_real_tensor("action", action, state.dtype)
         self.check_inputs(state, action)
         action = self.clip_action(action)
         h = self.dt / self.substeps
