@@ -40,6 +40,33 @@ class TrainingDivergedError(RuntimeError):
     """A loss became NaN/inf or exploded; the caller keeps its last good checkpoint."""
 
 
+class DivergenceGuard:
+    """Raise :class:`TrainingDivergedError` when a loss is non-finite or above ``explode_factor`` times its first value (plus 1e3).
+
+    Call :meth:`check` before the optimiser step, so that the bad update is never applied.
+
+    Example:
+        >>> guard = DivergenceGuard("model NLL", "lower the learning rate")
+        >>> guard.check(1.5, step=0)
+        >>> guard.check(float("nan"), step=1)
+        Traceback (most recent call last):
+        ...
+        sbrl.model_fitting.TrainingDivergedError: model NLL diverged at step 1: nan (first value 1.5); lower the learning rate. ...
+    """
+
+    def __init__(self, what: str, hint: str, explode_factor: float = 1e3):
+        self.what, self.hint, self.explode_factor = what, hint, float(explode_factor)
+        self.first: float | None = None
+
+    def check(self, value: float, step: int) -> None:
+        self.first = value if self.first is None else self.first
+        if not math.isfinite(value) or abs(value) > self.explode_factor * abs(self.first) + 1e3:
+            raise TrainingDivergedError(
+                f"{self.what} diverged at step {step}: {value!r} (first value {self.first:.4g}); {self.hint}. "
+                "The parameters were not updated with this batch."
+            )
+
+
 @dataclass
 class FitResult:
     """What :func:`fit_model` measured: the loss per step and the last diagnostics."""
@@ -111,18 +138,13 @@ def fit_model(
     if optimizer is None:
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
     result = FitResult()
-    first = None
+    guard = DivergenceGuard("model NLL", "lower the learning rate or check the data for outliers", explode_factor)
     bar = tqdm(range(steps), desc="model", disable=not progress, leave=False)
     for step in bar:
         out = loss(buffer.sample(batch_size))
         value = out["loss_model_nll"]
         v = float(value.detach())
-        first = v if first is None else first
-        if not math.isfinite(v) or abs(v) > explode_factor * abs(first) + 1e3:
-            raise TrainingDivergedError(
-                f"model NLL diverged at step {step}: {v!r} (first value {first:.4g}); lower the learning "
-                "rate or check the data for outliers. The model was not updated with this batch."
-            )
+        guard.check(v, step)
         optimizer.zero_grad(set_to_none=True)
         value.backward()
         optimizer.step()

@@ -123,6 +123,22 @@ class SafetySpec(nn.Module):
         """Boolean mask: which states lie in Su."""
         return self.unsafe_margin(states) >= 0
 
+    def with_unsafe_set(self, unsafe_set: StateSet) -> "SafetySpec":
+        """The same task with another unsafe set (S0, S and the reward are shared, not copied)."""
+        return SafetySpec(self.state_dim, self.initial_set, unsafe_set, self.state_space, self.reward_fn)
+
+    def dilated(self, delta) -> "SafetySpec":
+        """The task with Su enlarged by the box ``[-delta, delta]`` (a superset of the Minkowski sum;
+        see :meth:`~sbrl.envs.sets.StateSet.dilate`): what the practical safety bound trains against."""
+        return self.with_unsafe_set(self.unsafe_set.dilate(delta))
+
+    def state_box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Finite ``(low, high)`` per coordinate around S (for normalising network inputs)."""
+        low, high = self.state_space.sampling_box()
+        if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise ValueError(f"the state space has no finite box (low={low.tolist()}, high={high.tolist()}).")
+        return low, high
+
     def reward(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The known reward r(s, a), shape ``(*batch,)``."""
         self._check(states)

@@ -3,20 +3,24 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torch import nn
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from sbrl._validation import as_real_tensor, check_bool, check_finite, check_last_dim, check_positive_float, check_positive_int, normalize_batch_size
+from sbrl._validation import (
+    as_real_tensor, check_bool, check_finite, check_last_dim, check_positive_float, check_positive_int, normalize_batch_size,
+)
 from sbrl.envs.safe_control_env import SafeControlEnv, safety_entries, safety_output_specs, seed_generator
 from sbrl.envs.safety_spec import SafetySpec
-from sbrl.modules.neural_sde import SOLVERS, NeuralSDE
+from sbrl.modules.neural_sde import SOLVERS, check_sde_interface, euler_maruyama, sdeint_step
 
 
 class SDEModelEnv(ModelBasedEnvBase):
-    """Imagined rollouts of a :class:`~sbrl.modules.NeuralSDE` with the known reward and sets.
+    """Imagined rollouts of an SDE model (a :class:`~sbrl.modules.NeuralSDE`) with the known reward and sets.
 
     Contract:
 
@@ -33,9 +37,13 @@ class SDEModelEnv(ModelBasedEnvBase):
       its parameters are frozen, the model. :meth:`imagine` is the same rollout without TorchRL's
       per-step machinery (the fused path the losses use); it gives the same trajectories and
       gradients under the same seed.
+    * :meth:`transition` gives the mean and std of one Euler–Maruyama step (the model's Gaussian
+      step), which the barrier losses integrate against.
 
     Args:
-        sde (NeuralSDE): the model.
+        sde (nn.Module): the model: a :class:`~sbrl.modules.NeuralSDE`, or any module with its
+            interface (``drift(s, a)``, ``diffusion(s)``, ``state_dim``, ``action_dim``), for
+            example known dynamics written by hand.
         safety_spec (SafetySpec): the known S0, Su, S and reward.
         action_low, action_high (tensor-like): the action bounds.
         dt (float): control interval.
@@ -62,7 +70,7 @@ class SDEModelEnv(ModelBasedEnvBase):
 
     def __init__(
         self,
-        sde: NeuralSDE,
+        sde: nn.Module,
         safety_spec: SafetySpec,
         action_low,
         action_high,
@@ -75,8 +83,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         solver: str = "euler",
         process_noise: bool = True,
     ):
-        if not isinstance(sde, NeuralSDE):
-            raise TypeError(f"sde must be a sbrl.modules.NeuralSDE, got {type(sde).__name__}.")
+        check_sde_interface(sde)
         if not isinstance(safety_spec, SafetySpec):
             raise TypeError(f"safety_spec must be a SafetySpec, got {type(safety_spec).__name__}.")
         if safety_spec.state_dim != sde.state_dim:
@@ -105,7 +112,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         self._make_specs()
 
     @classmethod
-    def from_env(cls, env: SafeControlEnv, sde: NeuralSDE, **kwargs) -> "SDEModelEnv":
+    def from_env(cls, env: SafeControlEnv, sde: nn.Module, **kwargs) -> "SDEModelEnv":
         """A model env with the safety spec, action bounds, ``dt`` and horizon of a real env."""
         if not isinstance(env, SafeControlEnv):
             raise TypeError(f"env must be a SafeControlEnv (see sbrl.envs.make), got {type(env).__name__}.")
@@ -115,9 +122,37 @@ class SDEModelEnv(ModelBasedEnvBase):
         return cls(sde, system.safety_spec, system.action_low, system.action_high, system.dt, system.horizon, **kwargs)
 
     @property
-    def sde(self) -> NeuralSDE:
-        """The neural SDE (also ``world_model``)."""
+    def sde(self) -> nn.Module:
+        """The SDE model (also ``world_model``)."""
         return self.world_model
+
+    def with_safety_spec(self, safety_spec: SafetySpec, seed: int | None = None) -> "SDEModelEnv":
+        """A model env over the same SDE (shared, not copied) with another safety spec, e.g. a dilated Su.
+
+        ``seed=None`` seeds the new env from a draw of this env's generator (reproducible, not a copy
+        of this env's noise).
+        """
+        if seed is None:
+            seed = int(torch.randint(2**62, (1,), generator=self.rng, device=self.device))
+        return SDEModelEnv(
+            self.sde, safety_spec, self.action_low, self.action_high, self.dt, self.horizon,
+            batch_size=self.batch_size, device=self.device, seed=seed,
+            substeps=self.substeps, solver=self.solver, process_noise=self.process_noise,
+        )
+
+    def transition(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean ``s + f(s, a) dt`` and std ``g(s) sqrt(dt)`` of one Euler–Maruyama step over ``dt``.
+
+        The action is clipped to the bounds, as in :meth:`step`. This is the exact step density with
+        one Euler substep (and the one-step Gaussian approximation with more); with the noise
+        switched off the std is zero.
+        """
+        check_last_dim("state", state, self.sde.state_dim)
+        action = self._clip(action)
+        mean = state + self.sde.drift(state, action) * self.dt
+        if not self.process_noise:
+            return mean, torch.zeros_like(mean)
+        return mean, self.sde.diffusion(state) * math.sqrt(self.dt)
 
     def _make_specs(self) -> None:
         bs, dev = self.batch_size, self.device
@@ -155,7 +190,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         check_last_dim("observation", state, self.sde.state_dim)
         action = self._clip(tensordict.get("action"))
         z = self._draw_noise(state)
-        next_state = self.sde.step(state, action, self.dt, z, solver=self.solver)
+        next_state = sdeint_step(self.sde, state, action, self.dt, z, solver=self.solver)
         done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {**self._outputs(state, action, next_state), "done": done, "terminated": done.clone()},
@@ -189,7 +224,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         Gives the same tensordict entries as ``env.rollout(horizon, policy, tensordict=env.reset(td),
         auto_reset=False)`` (``observation``, ``action`` and ``next``'s ``observation``, ``reward``,
         ``cost``, ``unsafe_margin``), of shape ``(*batch, horizon)``, from the same noise draws. With
-        the Euler solver it integrates with :meth:`NeuralSDE.euler_step`; other solvers go through
+        the Euler solver it integrates with :func:`~sbrl.modules.neural_sde.euler_maruyama`; other solvers go through
         ``torchsde``.
 
         Args:
@@ -202,23 +237,23 @@ class SDEModelEnv(ModelBasedEnvBase):
         check_finite("initial_state", initial_state)
         batch = initial_state.shape[:-1]
         state = initial_state
-        steps = []
+        states, actions = [], []
         for _ in range(horizon):
             action = self._clip(policy(TensorDict({"observation": state}, batch_size=batch)).get("action"))
             z = self._draw_noise(state)
             if self.solver == "euler":
-                next_state = self.sde.euler_step(state, action, self.dt, z)
+                next_state = euler_maruyama(self.sde, state, action, self.dt, z)
             else:
-                next_state = self.sde.step(state, action, self.dt, z, solver=self.solver)
-            steps.append((state, action, self._outputs(state, action, next_state)))
+                next_state = sdeint_step(self.sde, state, action, self.dt, z, solver=self.solver)
+            states.append(state)
+            actions.append(action)
             state = next_state
         t_dim = len(batch)
+        observation, action = torch.stack(states, t_dim), torch.stack(actions, t_dim)
+        next_observation = torch.cat((observation.narrow(t_dim, 1, horizon - 1), state.unsqueeze(t_dim)), t_dim)
+        # reward, cost and margin once over the whole trajectory (same values as per step, fewer calls)
         out = TensorDict(
-            {
-                "observation": torch.stack([s for s, _, _ in steps], t_dim),
-                "action": torch.stack([a for _, a, _ in steps], t_dim),
-                "next": {k: torch.stack([o[k] for _, _, o in steps], t_dim) for k in steps[0][2]},
-            },
+            {"observation": observation, "action": action, "next": self._outputs(observation, action, next_observation)},
             batch_size=(*batch, horizon),
             device=self.device,
         )

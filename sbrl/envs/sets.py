@@ -6,7 +6,13 @@ A set lives on some coordinates (``dims``) of the state. Every set can
 * ``margin(states)``: a signed, 1-Lipschitz, distance-like value, ``>= 0`` inside the set and
   ``< 0`` outside (so ``contains(s) == (margin(s) >= 0)``);
 * ``sample(n, generator)``: ``n`` points of the set, uniform in its volume, as an ``(n, len(dims))``
-  tensor.
+  tensor;
+* ``sampling_box()``: a finite box ``(low, high)`` around the points ``sample`` draws (for input
+  normalisation);
+* ``dilate(delta)``: a set that contains the Minkowski sum of the set with the box
+  ``[-delta, delta]`` (``delta`` per state coordinate). It is exact for boxes and points (a box) and
+  for products of exact members, and a superset elsewhere (a ball grows by ``||delta[dims]||_2``, a
+  sphere's tolerance likewise): conservative, never optimistic. Margins stay 1-Lipschitz.
 
 :class:`Product` combines sets on disjoint coordinates into one set on the full state (its margin
 is the minimum of the members' margins, the margin of an intersection); coordinates that no member
@@ -73,6 +79,24 @@ class StateSet(nn.Module):
     def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:  # pragma: no cover
         raise NotImplementedError
 
+    def sampling_box(self) -> tuple[torch.Tensor, torch.Tensor]:  # pragma: no cover - abstract
+        """Finite ``(low, high)`` over ``dims`` that contain every sample."""
+        raise NotImplementedError
+
+    def dilate(self, delta) -> "StateSet":  # pragma: no cover - abstract
+        """A superset of the Minkowski sum with the box ``[-delta, delta]`` (``delta`` per state coordinate)."""
+        raise NotImplementedError
+
+    def _delta(self, delta) -> torch.Tensor:
+        """``delta[dims]`` as a float tensor, checked to be finite and non-negative."""
+        delta = torch.as_tensor(delta, dtype=torch.float32).reshape(-1)
+        if delta.numel() <= max(self.dims) or not bool(torch.isfinite(delta).all() and (delta >= 0).all()):
+            raise ValueError(
+                f"delta={delta.tolist()} is invalid: expected finite values >= 0, one per state "
+                f"coordinate (at least {max(self.dims) + 1})."
+            )
+        return delta[list(self.dims)]
+
 
 class Box(StateSet):
     """The axis-aligned box ``low <= s[dims] <= high``; a bound may be infinite (a half-space).
@@ -119,6 +143,19 @@ class Box(StateSet):
         span = self.sample_high - self.sample_low
         return self.sample_low + span * _rand(n, self.low.numel(), generator, self.low)
 
+    def sampling_box(self):
+        return self.sample_low.clone(), self.sample_high.clone()
+
+    def dilate(self, delta):
+        """The exact Minkowski sum: each finite side moves out by ``delta``.
+
+        Example:
+            >>> Box([-1.0, 1.2], [0.0, 1.7]).dilate([0.1, 0.2]).low
+            tensor([-1.1000,  1.0000])
+        """
+        d = self._delta(delta).to(self.low)
+        return Box(self.low - d, self.high + d, dims=self.dims, sample_low=self.sample_low - d, sample_high=self.sample_high + d)
+
 
 class Ball(StateSet):
     """The closed Euclidean ball ``||s[dims] - center|| <= radius``, sampled uniformly in volume.
@@ -151,6 +188,18 @@ class Ball(StateSet):
         radius = self.radius * (1 - 1e-6) * _rand(n, 1, generator, self.center) ** (1.0 / d)
         return self.center + radius * direction
 
+    def sampling_box(self):
+        return self.center - self.radius, self.center + self.radius
+
+    def dilate(self, delta):
+        """A superset of the Minkowski sum: the ball of radius ``radius + ||delta[dims]||_2``.
+
+        Example:
+            >>> Ball([5.0, 0.0], 1.0).dilate([0.3, 0.4]).radius
+            1.5
+        """
+        return Ball(self.center, self.radius + float(self._delta(delta).norm()), dims=self.dims)
+
 
 class Point(StateSet):
     """A single point (a set of measure zero): ``contains`` allows an absolute tolerance ``atol``.
@@ -178,6 +227,14 @@ class Point(StateSet):
         n = check_positive_int("n", n, allow_zero=True)
         return self.value.expand(n, -1).clone()
 
+    def sampling_box(self):
+        return self.value.clone(), self.value.clone()
+
+    def dilate(self, delta):
+        """The exact Minkowski sum of the tolerance box: a :class:`Box` of half-width ``atol + delta``."""
+        d = self._delta(delta).to(self.value) + self.atol
+        return Box(self.value - d, self.value + d, dims=self.dims)
+
 
 class UnitSphere(StateSet):
     """Unit vectors (for example quaternions), sampled uniformly on the sphere.
@@ -197,6 +254,14 @@ class UnitSphere(StateSet):
         n = check_positive_int("n", n, allow_zero=True)
         x = _randn(n, len(self.dims), generator, self._like)
         return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+    def sampling_box(self):
+        ones = torch.ones(len(self.dims), device=self._like.device, dtype=self._like.dtype)
+        return -ones, ones
+
+    def dilate(self, delta):
+        """A superset of the Minkowski sum: the shell tolerance grows by ``||delta[dims]||_2``."""
+        return UnitSphere(self.dims, atol=self.atol + float(self._delta(delta).norm()))
 
 
 class Product(StateSet):
@@ -240,3 +305,24 @@ class Product(StateSet):
         for member in self.members:
             out[:, list(member.dims)] = member.sample(n, generator)
         return out
+
+    def sampling_box(self):
+        """Over the full state: the members' boxes on their coordinates, ``(-inf, inf)`` on free ones."""
+        low = torch.full((self.state_dim,), -torch.inf, device=self._like.device, dtype=self._like.dtype)
+        high = torch.full((self.state_dim,), torch.inf, device=self._like.device, dtype=self._like.dtype)
+        for member in self.members:
+            m_low, m_high = member.sampling_box()
+            low[list(member.dims)], high[list(member.dims)] = m_low.to(low), m_high.to(high)
+        return low, high
+
+    def dilate(self, delta):
+        """Each member dilated on its own coordinates: exact where every member's dilation is, since
+        the box ``[-delta, delta]`` is itself a product over coordinates.
+
+        Example:
+            >>> su = Product([Ball([5.0, 0.0], 1.0, dims=(0, 1)), Box([-2.0], [5.0], dims=(2,))], state_dim=3)
+            >>> big = su.dilate([0.0, 0.0, 0.5])
+            >>> big.contains(torch.tensor([[5.0, 0.0, 5.4], [5.0, 0.0, 5.6]]))
+            tensor([ True, False])
+        """
+        return Product([m.dilate(delta) for m in self.members], state_dim=self.state_dim)

@@ -15,6 +15,65 @@ from sbrl.modules.brownian import GridBrownian
 from sbrl.modules.normalizer import Normalizer
 
 SOLVERS = ("euler", "milstein")
+SDE_INTERFACE = ("drift", "diffusion", "state_dim", "action_dim")
+
+
+def check_sde_interface(sde) -> None:
+    """Raise ``TypeError`` unless ``sde`` is an ``nn.Module`` with the :class:`NeuralSDE` interface.
+
+    The interface is ``drift(s, a)`` and ``diffusion(s)`` (batched, ``(*batch, state_dim)`` each,
+    the diagonal diffusion of an Itô SDE) and the ints ``state_dim`` and ``action_dim``: a learned
+    :class:`NeuralSDE` or known dynamics written by hand.
+    """
+    missing = [name for name in SDE_INTERFACE if not hasattr(sde, name)]
+    if not isinstance(sde, nn.Module) or missing:
+        raise TypeError(
+            f"sde must be an nn.Module with {', '.join(SDE_INTERFACE)} (the NeuralSDE interface); "
+            f"got {type(sde).__name__}" + (f" without {missing}." if missing else ", which is not an nn.Module.")
+        )
+
+
+def euler_maruyama(sde: nn.Module, state: torch.Tensor, action: torch.Tensor, dt: float, z: torch.Tensor) -> torch.Tensor:
+    """Euler–Maruyama over ``[0, dt]`` in ``z.shape[0]`` substeps from normals ``z``, the action held.
+
+    Works for any module with the NeuralSDE interface (see :func:`check_sde_interface`); the same
+    arithmetic, in the same order, as ``torchsde``'s Euler solver fed by
+    :class:`~sbrl.modules.brownian.GridBrownian` with the same ``z``.
+    """
+    h = dt / z.shape[0]
+    for k in range(z.shape[0]):
+        state = state + sde.drift(state, action) * h + sde.diffusion(state) * (z[k] * h**0.5)
+    return state
+
+
+def sdeint_step(
+    sde: nn.Module, state: torch.Tensor, action: torch.Tensor, dt: float, z: torch.Tensor | None = None, solver: str = "euler"
+) -> torch.Tensor:
+    """One control step of ``sde`` with ``torchsde.sdeint`` over ``[0, dt]`` and the action held.
+
+    Args:
+        sde: a module with the NeuralSDE interface.
+        state: ``(*batch, state_dim)``; action: ``(*batch, action_dim)``.
+        dt: the control interval.
+        z: standard normals of shape ``(substeps, *batch, state_dim)``; their count sets the number
+            of substeps. ``None``: one noise-free substep.
+        solver: ``"euler"`` (Euler–Maruyama, default) or ``"milstein"``.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver={solver!r} is not supported; choose one of {SOLVERS}.")
+    batch = state.shape[:-1]
+    d = sde.state_dim
+    if z is None:
+        z = torch.zeros(1, *batch, d, device=state.device, dtype=state.dtype)
+    if z.shape[1:] != state.shape:
+        raise ValueError(f"z has shape {tuple(z.shape)}; expected (substeps, {', '.join(map(str, state.shape))}).")
+    substeps = z.shape[0]
+    flat_state = state.reshape(-1, d)
+    flat_action = action.reshape(-1, sde.action_dim)
+    bm = GridBrownian(z.reshape(substeps, -1, d), t0=0.0, step=dt / substeps)
+    ts = torch.tensor([0.0, dt], device=state.device, dtype=state.dtype)
+    path = torchsde.sdeint(_HeldAction(sde, flat_action), flat_state, ts, bm=bm, method=solver, dt=dt / substeps)
+    return path[-1].reshape(state.shape)
 
 
 class NeuralSDE(nn.Module):
@@ -159,15 +218,8 @@ class NeuralSDE(nn.Module):
 
     # -- integration -----------------------------------------------------------------------------
     def euler_step(self, state: torch.Tensor, action: torch.Tensor, dt: float, z: torch.Tensor) -> torch.Tensor:
-        """Euler–Maruyama over ``[0, dt]`` in ``z.shape[0]`` substeps from normals ``z`` (the fused path).
-
-        Same arithmetic, in the same order, as ``torchsde``'s Euler solver fed by
-        :class:`~sbrl.modules.brownian.GridBrownian` with the same ``z``.
-        """
-        h = dt / z.shape[0]
-        for k in range(z.shape[0]):
-            state = state + self.drift(state, action) * h + self.diffusion(state) * (z[k] * h**0.5)
-        return state
+        """Euler–Maruyama over ``[0, dt]`` from normals ``z`` (the fused path): :func:`euler_maruyama`."""
+        return euler_maruyama(self, state, action, dt, z)
 
     def step(
         self,
@@ -177,38 +229,17 @@ class NeuralSDE(nn.Module):
         z: torch.Tensor | None = None,
         solver: str = "euler",
     ) -> torch.Tensor:
-        """One control step: ``torchsde.sdeint`` over ``[0, dt]`` with the action held.
-
-        Args:
-            state: ``(*batch, state_dim)``; action: ``(*batch, action_dim)``.
-            dt: the control interval.
-            z: standard normals of shape ``(substeps, *batch, state_dim)``; their count sets the
-                number of substeps. ``None``: one noise-free substep.
-            solver: ``"euler"`` (Euler–Maruyama, default) or ``"milstein"``.
-        """
-        if solver not in SOLVERS:
-            raise ValueError(f"solver={solver!r} is not supported; choose one of {SOLVERS}.")
-        batch = state.shape[:-1]
-        if z is None:
-            z = torch.zeros(1, *batch, self.state_dim, device=state.device, dtype=state.dtype)
-        if z.shape[1:] != state.shape:
-            raise ValueError(f"z has shape {tuple(z.shape)}; expected (substeps, {', '.join(map(str, state.shape))}).")
-        substeps = z.shape[0]
-        flat_state = state.reshape(-1, self.state_dim)
-        flat_action = action.reshape(-1, self.action_dim)
-        bm = GridBrownian(z.reshape(substeps, -1, self.state_dim), t0=0.0, step=dt / substeps)
-        ts = torch.tensor([0.0, dt], device=state.device, dtype=state.dtype)
-        path = torchsde.sdeint(_HeldAction(self, flat_action), flat_state, ts, bm=bm, method=solver, dt=dt / substeps)
-        return path[-1].reshape(state.shape)
+        """One control step: ``torchsde.sdeint`` over ``[0, dt]`` with the action held (:func:`sdeint_step`)."""
+        return sdeint_step(self, state, action, dt, z, solver)
 
 
 class _HeldAction(nn.Module):
-    """The SDE of one control interval: ``NeuralSDE`` with the action held (zero-order hold)."""
+    """The SDE of one control interval: a NeuralSDE-like module with the action held (zero-order hold)."""
 
     noise_type = "diagonal"
     sde_type = "ito"
 
-    def __init__(self, sde: NeuralSDE, action: torch.Tensor):
+    def __init__(self, sde: nn.Module, action: torch.Tensor):
         super().__init__()
         self.sde = sde
         self.action = action

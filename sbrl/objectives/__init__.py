@@ -1,5 +1,7 @@
 """TorchRL loss modules of sbrl."""
 
+from sbrl.objectives.barrier_loss import BarrierLoss
+from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss, smooth_max
 from sbrl.objectives.sde_model_loss import SDEModelLoss
 
-__all__ = ["SDEModelLoss"]
+__all__ = ["BarrierLoss", "SDEModelLoss", "SoftBarrierPolicyLoss", "smooth_max"]

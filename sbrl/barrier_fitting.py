@@ -1,0 +1,106 @@
+"""Train a soft barrier with :class:`~sbrl.objectives.BarrierLoss` on imagined and state-space samples."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from sbrl._validation import check_positive_int
+from sbrl.model_fitting import DivergenceGuard
+from sbrl.objectives.barrier_loss import BarrierLoss
+from sbrl.objectives.common import check_fraction, total_loss
+
+
+@torch.no_grad()
+def imagined_states(model_env, policy, episodes: int, horizon: int | None = None) -> torch.Tensor:
+    """All states of ``episodes`` imagined rollouts of ``policy`` from S0, ``(episodes * (horizon + 1), d)``.
+
+    Start states are drawn from the model env's S0 with its generator; the rollouts use its noise.
+    """
+    episodes = check_positive_int("episodes", episodes)
+    start = model_env.safety_spec.sample_initial(episodes, model_env.rng)
+    traj = model_env.imagine(policy, start, horizon)
+    states = torch.cat((start.unsqueeze(1), traj.get(("next", "observation"))), 1)
+    return states.reshape(-1, start.shape[-1])
+
+
+def visited_state_sampler(model_env, policy, batch_size: int, state_space_share: float = 0.25, episodes: int = 64, refresh: int = 50) -> Callable[[int], torch.Tensor]:
+    """A function ``step -> (batch_size, d)`` of visited states for barrier training.
+
+    A share ``state_space_share`` is drawn uniformly from S (so the barrier is trained where the real
+    system may go); the rest from a pool of imagined states of ``policy`` rebuilt every ``refresh``
+    steps from ``episodes`` rollouts.
+    """
+    batch_size = check_positive_int("batch_size", batch_size)
+    share = check_fraction("state_space_share", state_space_share, low_open=False)
+    refresh = check_positive_int("refresh", refresh)
+    n_space = int(round(share * batch_size))
+    pool: list[torch.Tensor] = []
+
+    def sample(step: int) -> torch.Tensor:
+        if step % refresh == 0 or not pool:
+            pool[:] = [imagined_states(model_env, policy, episodes)]
+        parts = [model_env.safety_spec.sample_state_space(n_space, model_env.rng)] if n_space else []
+        if batch_size - n_space:
+            index = torch.randint(pool[0].shape[0], (batch_size - n_space,), generator=model_env.rng, device=pool[0].device)
+            parts.append(pool[0][index])
+        return torch.cat(parts)
+
+    return sample
+
+
+@dataclass
+class BarrierFitResult:
+    """What :func:`fit_barrier` measured: the total loss per step and the last diagnostics."""
+
+    loss: list[float] = field(default_factory=list)
+    last: dict = field(default_factory=dict)
+
+
+def fit_barrier(
+    loss: BarrierLoss,
+    sample_states: Callable[[int], torch.Tensor],
+    steps: int,
+    optimizer: torch.optim.Optimizer | None = None,
+    lr: float = 1e-3,
+    explode_factor: float = 1e3,
+    progress: bool = False,
+) -> BarrierFitResult:
+    """Take ``steps`` Adam steps of ``loss`` on ``sample_states(step)``; only the barrier moves.
+
+    Raises :class:`~sbrl.model_fitting.TrainingDivergedError` before applying a step whose loss is
+    non-finite or above ``explode_factor`` times the first one (plus 1e3).
+
+    Example:
+        >>> from sbrl.envs import SDEModelEnv, make
+        >>> from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
+        >>> real = make("sde2d")
+        >>> model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=8, depth=1), batch_size=None, seed=0)
+        >>> policy = DeterministicPolicy.from_env(real, hidden=8)
+        >>> loss = BarrierLoss(SoftBarrier.from_spec(real.safety_spec, hidden=8), model, policy, seed=0)
+        >>> result = fit_barrier(loss, visited_state_sampler(model, policy, 64, episodes=4), steps=20)
+        >>> len(result.loss), sorted(result.last)[:2]
+        (20, ['eta_hat', 'lie_max'])
+    """
+    steps = check_positive_int("steps", steps)
+    if optimizer is None:
+        optimizer = torch.optim.Adam(loss.barrier.parameters(), lr=lr)
+    result = BarrierFitResult()
+    guard = DivergenceGuard("barrier loss", "lower the learning rate or the lie weight", explode_factor)
+    bar = tqdm(range(steps), desc="barrier", disable=not progress, leave=False, mininterval=1.0)
+    for step in bar:
+        states = sample_states(step)
+        out = loss(TensorDict({"observation": states}, batch_size=states.shape[:1]))
+        total = total_loss(out)
+        value = float(total.detach())
+        guard.check(value, step)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        result.loss.append(value)
+    result.last = {k: float(out[k]) for k in out.keys() if not k.startswith("loss_")}
+    return result

@@ -1,0 +1,255 @@
+"""The evaluation protocol of the paper's Table 1: safe rate, return and safety lower bounds.
+
+* :func:`evaluate_policy`: s_e over N real trajectories (default 500, noise on, full horizon, start
+  states from S0) with its 95% Clopper–Pearson interval, J (mean, std) and the first unsafe step of
+  each unsafe trajectory.
+* :func:`model_mismatch`: Delta, the per-coordinate largest gap between real and model rollouts of
+  the policy from the same start states. The pairs are **noise-free** (both the real env and the
+  model roll out their drift only): two independent noise paths would measure mostly the noise, not
+  the model (on ``sde2d`` under a trained policy, Delta = (0.047, 0.345) with independent noise
+  against (0.003, 0.011) noise-free). The stochasticity is accounted for by the barrier, which is
+  trained on the model's noisy step.
+* :func:`practical_lower_bound`: Su enlarged by Delta (:meth:`~sbrl.envs.SafetySpec.dilated`), a
+  barrier retrained on it with the policy and the model frozen, then ``1 - max B(imagined) / lam_u``
+  (the paper's practical bound, divided by lam_u = min B on the enlarged Su as Ville's inequality
+  asks), the bound ``1 - eta / lam_u`` and Kushner's finite-horizon c-martingale bound
+  ``1 - (eta + c T) / lam_u``, each flagged valid when it is at most the measured s_e.
+* :class:`SafetyEvaluationHook`: the same evaluation as a TorchRL trainer hook.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.trainers import TrainerHookBase
+
+from sbrl._validation import check_positive_int
+from sbrl.barrier_fitting import fit_barrier, imagined_states, visited_state_sampler
+from sbrl.envs.safe_control_env import SafeControlEnv
+from sbrl.objectives.barrier_loss import BarrierLoss
+from sbrl.stats import clopper_pearson
+
+
+@dataclass
+class SafetyEvaluation:
+    """The real-env metrics of a policy (see :func:`evaluate_policy`)."""
+
+    episodes: int
+    safe: int
+    safe_rate: float
+    ci_low: float
+    ci_high: float
+    return_mean: float
+    return_std: float
+    first_unsafe_steps: list[int] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _evaluation_env(env: SafeControlEnv, episodes: int, seed: int, process_noise: bool = True) -> SafeControlEnv:
+    if not isinstance(env, SafeControlEnv):
+        raise TypeError(f"env must be a SafeControlEnv (see sbrl.envs.make), got {type(env).__name__}.")
+    return SafeControlEnv(env.system, batch_size=episodes, device=env.device, seed=seed, process_noise=process_noise)
+
+
+@torch.no_grad()
+def rollout_policy(env: SafeControlEnv, policy, episodes: int = 500, seed: int = 0, process_noise: bool = True, start=None):
+    """``episodes`` full-horizon real trajectories of ``policy`` (deterministic mode) in a fresh copy of ``env``.
+
+    ``start`` (``(episodes, d)``) fixes the initial states; by default they are drawn from S0.
+    """
+    episodes = check_positive_int("episodes", episodes)
+    copy_env = _evaluation_env(env, episodes, seed, process_noise)
+    td = copy_env.reset()
+    if start is not None:
+        td.set("observation", start.to(td.device))
+        td = copy_env.reset(td, set_state=True)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return copy_env.rollout(copy_env.horizon, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
+
+
+def evaluate_policy(env: SafeControlEnv, policy, episodes: int = 500, seed: int = 0) -> SafetyEvaluation:
+    """s_e, its 95% Clopper–Pearson interval, J and the first unsafe steps over ``episodes`` real trajectories.
+
+    A trajectory is safe when none of its reached states lies in Su (the start states lie in S0).
+
+    Example:
+        >>> from tensordict.nn import TensorDictModule
+        >>> from sbrl.envs import make
+        >>> from sbrl.demo import ConstantPlusLinear
+        >>> policy = TensorDictModule(ConstantPlusLinear([[-0.5, -3.3]], [0.0]), ["observation"], ["action"])
+        >>> result = evaluate_policy(make("sde2d"), policy, episodes=100, seed=0)
+        >>> result.safe_rate, round(result.ci_low, 3)
+        (1.0, 0.964)
+    """
+    td = rollout_policy(env, policy, episodes, seed)
+    cost = td.get(("next", "cost")).squeeze(-1)                    # (episodes, T)
+    unsafe = cost.amax(-1) > 0
+    first = cost.argmax(-1)[unsafe] + 1
+    safe = int((~unsafe).sum())
+    low, high = clopper_pearson(safe, episodes)
+    ret = td.get(("next", "reward")).sum(dim=(-2, -1))
+    return SafetyEvaluation(
+        episodes=episodes, safe=safe, safe_rate=safe / episodes, ci_low=low, ci_high=high,
+        return_mean=float(ret.mean()), return_std=float(ret.std()) if episodes > 1 else 0.0,
+        first_unsafe_steps=[int(t) for t in first],
+    )
+
+
+@torch.no_grad()
+def model_mismatch(env: SafeControlEnv, model_env, policy, episodes: int = 100, seed: int = 0) -> torch.Tensor:
+    """Delta per coordinate: ``max_{i, t} |s_real - s_model|`` over noise-free paired rollouts from the same S0 states.
+
+    Both the real env and the model roll out without noise, from the same start states, under the
+    policy's deterministic action (see the module docstring for why).
+    """
+    real = rollout_policy(env, policy, episodes, seed, process_noise=False)
+    start = real.get("observation")[:, 0]
+    quiet = model_env.with_safety_spec(model_env.safety_spec, seed=seed)
+    quiet.process_noise = False
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        imagined = quiet.imagine(policy, start, env.horizon)
+    gap = (real.get(("next", "observation")) - imagined.get(("next", "observation"))).abs()
+    return gap.reshape(-1, gap.shape[-1]).amax(0)
+
+
+def c_martingale_bound(eta: float, c: float, horizon: int, lam_u: float) -> float:
+    """Kushner's finite-horizon bound on the safe probability: ``1 - (eta + c T) / lam_u`` (clipped to [0, 1]).
+
+    ``eta`` bounds B on S0, ``c >= 0`` the largest per-step increase of E[B] outside Su, ``lam_u``
+    the smallest B on Su.
+
+    Example:
+        >>> c_martingale_bound(eta=0.01, c=1e-4, horizon=100, lam_u=0.99)
+        0.9797979797979798
+    """
+    if not lam_u > 0:
+        return 0.0
+    return min(1.0, max(0.0, 1.0 - (eta + max(c, 0.0) * horizon) / lam_u))
+
+
+@dataclass
+class PracticalBound:
+    """The lower bounds of :func:`practical_lower_bound`, each with ``lam_u`` and its validity against s_e."""
+
+    delta: list[float]
+    lam_u: float
+    eta: float
+    max_imagined: float
+    c: float
+    horizon: int
+    practical: float
+    ville: float
+    c_martingale: float
+    safe_rate: float | None = None
+    valid: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def practical_lower_bound(
+    env: SafeControlEnv,
+    model_env,
+    policy,
+    barrier,
+    steps: int = 1000,
+    episodes: int = 200,
+    batch_size: int = 1024,
+    seed: int = 0,
+    safe_rate: float | None = None,
+    lr: float = 1e-3,
+    loss_kwargs: dict | None = None,
+    progress: bool = False,
+) -> PracticalBound:
+    """The paper's practical safety lower bound, with Ville's and the c-martingale bound beside it.
+
+    Delta from noise-free pairs (:func:`model_mismatch`); Su dilated by Delta; a copy of ``barrier``
+    retrained for ``steps`` on the enlarged set with the policy and the model frozen (imagined
+    states of the policy plus states of S); then, over ``episodes`` fresh imagined rollouts and
+    S0 / Su samples: ``lam_u`` (min B on the enlarged Su), ``eta`` (max B on S0), ``max_imagined``
+    (max B over the imagined states) and ``c`` (the largest increase of E[B] outside the enlarged
+    Su). ``valid`` says for each bound whether it is at most ``safe_rate`` (the measured s_e, when
+    given): a bound above s_e is flagged, not hidden.
+    """
+    delta = model_mismatch(env, model_env, policy, seed=seed)
+    enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
+    retrained = copy.deepcopy(barrier)
+    loss = BarrierLoss(retrained, enlarged, policy, seed=seed, **(loss_kwargs or {}))
+    sampler = visited_state_sampler(enlarged, policy, batch_size)
+    fit_barrier(loss, sampler, steps, lr=lr, progress=progress)
+    spec = enlarged.safety_spec
+    generator = torch.Generator(device=enlarged.device).manual_seed(seed)
+    with torch.no_grad():
+        lam_u = float(retrained.value(spec.sample_unsafe(8192, generator)).min())
+        eta = float(retrained.value(spec.sample_initial(8192, generator)).max())
+        states = imagined_states(enlarged, policy, episodes)
+        max_imagined = float(retrained.value(states).max())
+        increase, _, outside = loss.increase(states)
+        c = max(float(increase[outside].max()) if bool(outside.any()) else 0.0, 0.0)
+    horizon = int(enlarged.horizon)
+    bounds = dict(
+        practical=max(0.0, 1.0 - max_imagined / lam_u),
+        ville=max(0.0, 1.0 - eta / lam_u),
+        c_martingale=c_martingale_bound(eta, c, horizon, lam_u),
+    )
+    valid = {} if safe_rate is None else {k: bool(v <= safe_rate) for k, v in bounds.items()}
+    return PracticalBound(
+        delta=[float(x) for x in delta], lam_u=lam_u, eta=eta, max_imagined=max_imagined, c=c, horizon=horizon,
+        safe_rate=safe_rate, valid=valid, **bounds,
+    )
+
+
+class SafetyEvaluationHook(TrainerHookBase):
+    """:func:`evaluate_policy` as a TorchRL trainer hook, logged through the trainer's logger.
+
+    Registered at ``"post_steps_log"`` (like TorchRL's ``LogValidationReward``): every ``interval``-th
+    call it evaluates the policy on ``episodes`` fresh real trajectories and returns
+    ``{prefix}/safe_rate``, ``{prefix}/safe_rate_ci_low``, ``{prefix}/return_mean`` and
+    ``{prefix}/return_std``, which the trainer logs. The last evaluation is kept in ``last``.
+
+    Args:
+        env (SafeControlEnv): the real env (copied at the evaluation batch size).
+        policy: the policy to evaluate (deterministic mode).
+        interval (int): evaluate every ``interval`` calls. Default 1.
+        episodes (int): trajectories per evaluation. Default 500.
+        seed (int): seed of the evaluation env; each evaluation adds its call count.
+        prefix (str): log-name prefix. Default ``"eval"``.
+    """
+
+    def __init__(self, env: SafeControlEnv, policy, interval: int = 1, episodes: int = 500, seed: int = 0, prefix: str = "eval"):
+        self.env = env
+        self.policy = policy
+        self.interval = check_positive_int("interval", interval)
+        self.episodes = check_positive_int("episodes", episodes)
+        self.seed = int(seed)
+        self.prefix = prefix
+        self.count = 0
+        self.last: SafetyEvaluation | None = None
+
+    def __call__(self, batch=None) -> dict | None:
+        out = None
+        if self.count % self.interval == 0:
+            self.last = evaluate_policy(self.env, self.policy, self.episodes, seed=self.seed + self.count)
+            out = {
+                f"{self.prefix}/safe_rate": self.last.safe_rate,
+                f"{self.prefix}/safe_rate_ci_low": self.last.ci_low,
+                f"{self.prefix}/return_mean": self.last.return_mean,
+                f"{self.prefix}/return_std": self.last.return_std,
+            }
+        self.count += 1
+        return out
+
+    def register(self, trainer, name: str = "safety_evaluation") -> None:
+        trainer.register_module(name, self)
+        trainer.register_op("post_steps_log", self)
+
+    def state_dict(self) -> dict:
+        return {"count": self.count}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.count = int(state_dict["count"])

@@ -1,0 +1,107 @@
+"""The soft barrier B: S -> (0, 1), an MLP with a sigmoid output over box-normalised states."""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import MLP
+
+from sbrl._validation import check_finite, check_last_dim, check_positive_int
+from sbrl.envs.safety_spec import SafetySpec
+
+
+class BarrierNetwork(nn.Module):
+    """``B(s) = sigmoid(MLP((s - center) / half_width))``, shape ``(*batch, 1)``, values in (0, 1).
+
+    The normalising box (``low``, ``high``) is kept in buffers, so checkpoints carry it.
+
+    Args:
+        low, high (tensor-like): the box the inputs are normalised by (coordinates of zero width get
+            a half-width of ``1e-3``).
+        hidden (int): width. Default 64.
+        depth (int): hidden layers. Default 3.
+        activation (type): activation class. Default ``nn.Softplus`` (the authors' choice).
+    """
+
+    def __init__(self, low, high, hidden: int = 64, depth: int = 3, activation: type[nn.Module] = nn.Softplus):
+        super().__init__()
+        low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
+        high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
+        if low.shape != high.shape or not bool(torch.isfinite(low).all() and torch.isfinite(high).all() and (low <= high).all()):
+            raise ValueError(f"the barrier's box needs finite low <= high of equal length, got {low.tolist()} and {high.tolist()}.")
+        self.state_dim = low.numel()
+        self.register_buffer("center", (low + high) / 2)
+        self.register_buffer("half_width", ((high - low) / 2).clamp_min(1e-3))
+        self.mlp = MLP(
+            in_features=self.state_dim,
+            out_features=1,
+            num_cells=[check_positive_int("hidden", hidden)] * check_positive_int("depth", depth, allow_zero=True),
+            activation_class=activation,
+        )
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.mlp((state - self.center) / self.half_width))
+
+
+class SoftBarrier(TensorDictModule):
+    """The soft barrier as a TensorDict module: ``observation`` -> ``barrier`` (keys configurable).
+
+    Contract: ``B(s)`` lies in (0, 1); it is trained (see :class:`~sbrl.objectives.BarrierLoss`) to
+    be small on S0, near 1 on Su and a supermartingale along the model's dynamics, so that
+    ``max B on S0 / min B on Su`` bounds the probability of ever entering Su. :meth:`value` is the
+    same function on plain tensors (what the losses call, without TensorDict overhead).
+
+    Args:
+        state_dim (int): size of the state.
+        low, high (tensor-like): the normalising box, usually that of the state space S.
+        hidden, depth, activation: the MLP (defaults 64, 3, ``nn.Softplus``).
+        in_key, out_key (NestedKey): TensorDict keys. Defaults ``"observation"`` and ``"barrier"``.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from sbrl.envs import make
+        >>> barrier = SoftBarrier.from_spec(make("sde2d").safety_spec, hidden=16)
+        >>> barrier(TensorDict({"observation": torch.zeros(5, 2)}, [5]))["barrier"].shape
+        torch.Size([5, 1])
+        >>> bool(((barrier.value(torch.randn(7, 2)) > 0) & (barrier.value(torch.randn(7, 2)) < 1)).all())
+        True
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        low,
+        high,
+        hidden: int = 64,
+        depth: int = 3,
+        activation: type[nn.Module] = nn.Softplus,
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = "barrier",
+    ):
+        net = BarrierNetwork(low, high, hidden=hidden, depth=depth, activation=activation)
+        if net.state_dim != check_positive_int("state_dim", state_dim):
+            raise ValueError(f"the barrier's box has {net.state_dim} coordinates but state_dim={state_dim}.")
+        super().__init__(net, in_keys=[in_key], out_keys=[out_key])
+        self.state_dim = net.state_dim
+
+    @classmethod
+    def from_spec(cls, spec: SafetySpec, **kwargs) -> "SoftBarrier":
+        """A barrier normalised by the box of the spec's state space S."""
+        low, high = spec.state_box()
+        return cls(spec.state_dim, low, high, **kwargs)
+
+    @property
+    def net(self) -> BarrierNetwork:
+        return self.module
+
+    def value(self, state: torch.Tensor) -> torch.Tensor:
+        """``B(state)`` of shape ``(*batch, 1)`` from a ``(*batch, state_dim)`` tensor."""
+        check_last_dim("barrier input", state, self.state_dim)
+        return self.module(state)
+
+    def checked_value(self, state: torch.Tensor) -> torch.Tensor:
+        """:meth:`value` after checking that ``state`` is finite (for public entry points)."""
+        check_finite("barrier input", state)
+        return self.value(state)

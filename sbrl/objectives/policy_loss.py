@@ -1,0 +1,165 @@
+"""The policy objective of the soft-barrier method: imagined return against the barrier (the upper problem)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from sbrl._validation import check_positive_float, check_positive_int
+from sbrl.modules.barrier import SoftBarrier
+from sbrl.modules.expectation import GaussianExpectation
+from sbrl.objectives.common import (
+    KeyedInputs, check_fraction, check_weight, frozen, masked_max, masked_mean, supermartingale_increase,
+)
+
+
+def smooth_max(values: torch.Tensor, temperature: float) -> torch.Tensor:
+    """``sum softmax(t x) x``: a smooth maximum that never exceeds the true one.
+
+    It lies between the mean and the max and tends to the max as the temperature grows. Unlike
+    ``logsumexp(t x) / t``, it adds no offset (that one exceeds the max by up to ``log(N) / t``,
+    which for N = 6400 states at t = 10 is 0.88 and would swamp a barrier in (0, 1)).
+
+    Example:
+        >>> x = torch.tensor([0.1, 0.2, 0.9])
+        >>> bool(smooth_max(x, 50.0) <= x.max()), round(float(smooth_max(x, 50.0)), 3)
+        (True, 0.9)
+    """
+    flat = values.reshape(-1)
+    return (torch.softmax(temperature * flat, 0) * flat).sum()
+
+
+class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
+    """``-J_hat / J_scale + eta_weight * eta_traj^2 + lie_weight * L_lie`` by backpropagation through the model.
+
+    From the start states of its input the policy is rolled out in the model env's fused path
+    (:meth:`~sbrl.envs.SDEModelEnv.imagine`), with the model and the barrier frozen: only the policy
+    receives gradients.
+
+    * ``J_hat``: the mean discounted imagined return with the known reward; ``J_scale`` a fixed
+      normaliser (``return_scale``; by default the horizon times the mean |r| at the first batch of
+      start states under the mid action, fixed then and kept in a buffer so checkpoints carry it).
+    * ``eta_traj``: a :func:`smooth_max` of B over the imagined states (start states included),
+      matching the paper's practical bound ``1 - max B``; the detached ``eta_traj`` entry is the
+      true maximum.
+    * ``L_lie``: the barrier loss's supermartingale term at the imagined states (detached), whose
+      gradient reaches the policy only through its action, i.e. through the model's next states.
+
+    Keys (:meth:`set_keys`): ``observation``: the start states (any batch shape, usually S0 samples).
+
+    Returns ``loss_return``, ``loss_eta``, ``loss_lie`` (their sum is the objective) and the detached
+    ``imagined_return`` (mean undiscounted return), ``eta_traj`` and ``lie_max``.
+
+    Args:
+        policy: a TensorDict policy ``observation`` -> ``action`` (e.g. :class:`~sbrl.modules.DeterministicPolicy`).
+        barrier (SoftBarrier): the barrier (frozen here).
+        model_env (SDEModelEnv): the model (frozen here).
+        eta_weight (float >= 0): lam. Default 1.
+        lie_weight (float >= 0): mu. Default 1.
+        lie_margin (float >= 0): as in :class:`~sbrl.objectives.BarrierLoss`. Default 0.
+        return_scale (float, optional): J_scale (see above).
+        gamma (float in (0, 1]): discount. Default 1.
+        horizon (int, optional): imagined steps (default: the model env's horizon).
+        temperature (float > 0): of the smooth maximum. Default 50.
+        expectation (GaussianExpectation, optional): default quadrature.
+
+    Example:
+        >>> from sbrl.envs import SDEModelEnv, make
+        >>> from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
+        >>> real = make("sde2d")
+        >>> model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), batch_size=None, seed=0)
+        >>> policy = DeterministicPolicy.from_env(real, hidden=8)
+        >>> loss = SoftBarrierPolicyLoss(policy, SoftBarrier.from_spec(real.safety_spec, hidden=8), model, horizon=5)
+        >>> out = loss(TensorDict({"observation": real.safety_spec.sample_initial(16)}, [16]))
+        >>> sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+        >>> all(p.grad is not None for p in policy.parameters())
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable input keys.
+
+        Attributes:
+            observation (NestedKey): the start states of the imagined rollouts. Defaults to ``"observation"``.
+        """
+
+        observation: NestedKey = "observation"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_return", "loss_eta", "loss_lie", "imagined_return", "eta_traj", "lie_max"]
+
+    def __init__(
+        self,
+        policy,
+        barrier: SoftBarrier,
+        model_env,
+        *,
+        eta_weight: float = 1.0,
+        lie_weight: float = 1.0,
+        lie_margin: float = 0.0,
+        return_scale: float | None = None,
+        gamma: float = 1.0,
+        horizon: int | None = None,
+        temperature: float = 50.0,
+        expectation: GaussianExpectation | None = None,
+    ):
+        super().__init__()
+        self._set_in_keys()
+        if not isinstance(barrier, SoftBarrier):
+            raise TypeError(f"barrier must be a sbrl.modules.SoftBarrier, got {type(barrier).__name__}.")
+        self.policy = policy
+        self.barrier = barrier
+        self.model_env = model_env
+        self.eta_weight = check_weight("eta_weight", eta_weight)
+        self.lie_weight = check_weight("lie_weight", lie_weight)
+        self.lie_margin = check_weight("lie_margin", lie_margin)
+        scale = float("nan") if return_scale is None else check_positive_float("return_scale", return_scale)
+        self.register_buffer("return_scale", torch.tensor(scale))
+        self.gamma = check_fraction("gamma", gamma)
+        self.horizon = model_env.horizon if horizon is None else check_positive_int("horizon", horizon)
+        self.temperature = check_positive_float("temperature", temperature)
+        self.expectation = expectation if expectation is not None else GaussianExpectation()
+        self.register_buffer("discount", self.gamma ** torch.arange(self.horizon, dtype=torch.float32))
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._set_in_keys()
+
+    @torch.no_grad()
+    def _fix_return_scale(self, start: torch.Tensor) -> None:
+        env = self.model_env
+        mid = ((env.action_low + env.action_high) / 2).expand(*start.shape[:-1], -1)
+        typical = env.safety_spec.reward(start, mid).abs().mean()
+        self.return_scale.fill_(float(typical.clamp_min(1e-6)) * self.horizon)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        start = self.get_states(tensordict, "observation", self.barrier.state_dim)
+        if not bool(torch.isfinite(self.return_scale)):
+            self._fix_return_scale(start)
+        with frozen(self.model_env.sde, self.barrier):
+            traj = self.model_env.imagine(self.policy, start, self.horizon)
+            rewards = traj.get(("next", "reward")).squeeze(-1)                      # (N, T)
+            discounted = (rewards * self.discount.to(rewards)).sum(-1).mean()
+            states = torch.cat((start.unsqueeze(1), traj.get(("next", "observation"))), 1)  # (N, T+1, d)
+            b = self.barrier.value(states)
+            increase, _, outside = supermartingale_increase(
+                self.barrier.value, self.model_env, self.policy,
+                traj.get("observation").detach().reshape(-1, start.shape[-1]), self.expectation,
+            )
+        lie = masked_mean(torch.relu(increase + self.lie_margin).squeeze(-1), outside)
+        return TensorDict(
+            {
+                "loss_return": -discounted / self.return_scale,
+                "loss_eta": self.eta_weight * smooth_max(b, self.temperature) ** 2,
+                "loss_lie": self.lie_weight * lie,
+                "imagined_return": rewards.detach().sum(-1).mean(),
+                "eta_traj": b.detach().max(),
+                "lie_max": masked_max(increase.detach().squeeze(-1), outside),
+            },
+            batch_size=[],
+        )

@@ -1,0 +1,309 @@
+"""The soft-barrier method's pieces: known answers, composition, gradient ownership and bad inputs."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from sbrl._validation import MissingKeyError
+from sbrl.barrier_fitting import fit_barrier, visited_state_sampler
+from sbrl.envs import Ball, Box, NormReward, Point, Product, SafetySpec, SDEModelEnv, UnitSphere, make
+from sbrl.evaluation import c_martingale_bound, evaluate_policy
+from sbrl.modules import DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier, gauss_hermite, sigma_points
+from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss, smooth_max
+from sbrl.stats import clopper_pearson
+
+
+class ConstantDrift(nn.Module):
+    """Known dynamics with the NeuralSDE interface: ``ds = mu dt + sigma dW`` (the action is ignored)."""
+
+    state_dim, action_dim = 1, 1
+
+    def __init__(self, mu: float, sigma: float):
+        super().__init__()
+        self.mu, self.sigma = mu, sigma
+
+    def drift(self, state, action):
+        return torch.full_like(state, self.mu)
+
+    def diffusion(self, state):
+        return torch.full_like(state, self.sigma)
+
+
+def zero_policy():
+    return TensorDictModule(lambda obs: torch.zeros_like(obs), in_keys=["observation"], out_keys=["action"])
+
+
+# -- known answer -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("d, sigma", [(0.5, 1.0), (1.0, 1.0), (0.5, 0.0)])
+def test_barrier_bound_on_brownian_motion_with_drift_is_valid_and_tight(d, sigma):
+    """Brownian motion with drift mu = -1 from -d enters Su = [0, inf) with probability exp(-2 d / sigma^2)."""
+    mu = -1.0
+    true_unsafe = math.exp(-2 * abs(mu) * d / sigma**2) if sigma > 0 else 0.0
+    spec = SafetySpec(1, Point([-d]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-4.0], [1.0]), NormReward((0,)))
+    model = SDEModelEnv(ConstantDrift(mu, sigma), spec, [-1.0], [1.0], dt=0.1, horizon=100, batch_size=None, seed=0)
+    barrier = SoftBarrier.from_spec(spec)
+    loss = BarrierLoss(barrier, model, zero_policy(), seed=0)
+    generator = torch.Generator().manual_seed(0)
+    fit_barrier(loss, lambda step: spec.sample_state_space(256, generator), steps=1500)
+    with torch.no_grad():
+        lam_u = float(barrier.value(spec.sample_unsafe(4096, generator)).min())
+        eta = float(barrier.value(torch.tensor([[-d]])))
+    bound = eta / lam_u
+    assert bound >= true_unsafe            # valid: the safe-probability bound 1 - bound is below the truth
+    assert bound - true_unsafe <= 0.1      # not vacuous
+    increase, _, outside = loss.increase(torch.linspace(-4.0, 0.0, 2001).unsqueeze(-1))
+    assert float(increase[outside].max()) <= 1e-3
+
+
+# -- the conditional expectation --------------------------------------------------------------------
+def test_quadrature_is_exact_where_it_should_be():
+    theta, m, s = 2.0, torch.tensor([[-0.5]]), torch.tensor([[0.3]])
+    value, stderr = GaussianExpectation()(lambda x: torch.exp(theta * x), m, s)
+    torch.testing.assert_close(value, torch.exp(theta * m + theta**2 * s**2 / 2), rtol=1e-5, atol=0)
+    assert float(stderr.abs().max()) == 0.0
+    # 6 noisy coordinates: the sigma-point rule, exact for a cubic polynomial
+    expect = GaussianExpectation()
+    assert expect.standard_rule(6)[0].shape == (13, 6)
+    mean, std = torch.randn(4, 6, dtype=torch.float64), torch.rand(4, 6, dtype=torch.float64) + 0.1
+    value, _ = expect(lambda x: (x**3 + x**2).sum(-1, keepdim=True), mean, std)
+    torch.testing.assert_close(value, (mean**3 + 3 * mean * std**2 + mean**2 + std**2).sum(-1, keepdim=True))
+    x, w = gauss_hermite(20)
+    assert abs(float((w * x**6).sum()) - 15.0) < 1e-9
+    points, weights = sigma_points(3)
+    assert points.shape == (7, 3) and abs(float(weights.sum()) - 1) < 1e-12
+
+
+def test_monte_carlo_reports_its_standard_error():
+    expect = GaussianExpectation(rule="monte_carlo", samples=8, generator=torch.Generator().manual_seed(0))
+    mean, std = torch.zeros(2000, 1), torch.ones(2000, 1)
+    value, stderr = expect(lambda x: x, mean, std)
+    assert abs(float(stderr.mean()) - 1 / math.sqrt(8)) < 0.03
+    assert abs(float(value.std()) - 1 / math.sqrt(8)) < 0.03
+    # floor-level noise on a coordinate is held at the mean
+    assert GaussianExpectation().noisy_dims(torch.tensor([[1e-4, 0.2]])) == [1]
+
+
+def test_smooth_max_never_exceeds_the_max():
+    values = torch.rand(6400)
+    soft = smooth_max(values, 50.0)
+    assert float(soft) <= float(values.max()) and float(soft) > float(values.max()) - 0.05
+    flat = torch.full((6400,), 0.5)  # the offset it avoids: logsumexp exceeds the max by log(N) / t
+    assert float(torch.logsumexp(10 * flat, 0) / 10) == pytest.approx(0.5 + math.log(6400) / 10)
+    assert float(smooth_max(flat, 10.0)) == pytest.approx(0.5)
+
+
+# -- gradients move only what each loss owns --------------------------------------------------------
+def _pieces():
+    real = make("sde2d", seed=0)
+    sde = NeuralSDE(2, 1, hidden=16, depth=1)
+    model = SDEModelEnv.from_env(real, sde, batch_size=None, seed=0)
+    policy = DeterministicPolicy.from_env(real, hidden=16)
+    barrier = SoftBarrier.from_spec(real.safety_spec, hidden=16)
+    return real, sde, model, policy, barrier
+
+
+def _grads(module):
+    return [p.grad for p in module.parameters() if p.grad is not None and bool(p.grad.abs().sum() > 0)]
+
+
+def test_barrier_loss_moves_only_the_barrier():
+    real, sde, model, policy, barrier = _pieces()
+    out = BarrierLoss(barrier, model, policy, seed=0)(TensorDict({"observation": real.safety_spec.sample_state_space(64)}, [64]))
+    sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+    assert _grads(barrier) and not _grads(sde) and not _grads(policy)
+
+
+def test_policy_loss_moves_only_the_policy_and_restores_flags():
+    real, sde, model, policy, barrier = _pieces()
+    sde.drift_skip.weight.requires_grad_(False)   # a user's own freeze must survive the loss
+    loss = SoftBarrierPolicyLoss(policy, barrier, model, horizon=10)
+    out = loss(TensorDict({"observation": real.safety_spec.sample_initial(32)}, [32]))
+    sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+    assert _grads(policy) and not _grads(sde) and not _grads(barrier)
+    assert not sde.drift_skip.weight.requires_grad and sde.drift_skip.bias.requires_grad
+    assert all(p.requires_grad for p in barrier.parameters())
+    assert float(out["eta_traj"]) <= 1 and torch.isfinite(loss.return_scale)
+
+
+def test_lie_weight_follows_violations_and_is_checkpointed():
+    real, sde, model, policy, barrier = _pieces()
+    loss = BarrierLoss(barrier, model, policy, lie_weight=1.0, lie_weight_growth=2.0, lie_tolerance=1e-9, seed=0)
+    td = TensorDict({"observation": real.safety_spec.sample_state_space(256)}, [256])
+    out = loss(td)
+    assert float(out["lie_max"]) > loss.lie_tolerance and float(loss.lie_weight) == 2.0
+    with torch.no_grad():
+        loss(td)  # evaluation calls leave the schedule alone
+    assert float(loss.lie_weight) == 2.0
+    assert float(loss.state_dict()["lie_weight"]) == 2.0
+    fresh = BarrierLoss(SoftBarrier.from_spec(real.safety_spec, hidden=16), model, policy)
+    fresh.load_state_dict(loss.state_dict())
+    assert float(fresh.lie_weight) == 2.0
+    loss.set_keys(observation="visited")
+    assert loss.in_keys[0] == "visited" and "loss_lie" in loss.out_keys and "BarrierLoss" in repr(loss)
+
+
+# -- composition: a system of our own, written from the README ---------------------------------------
+def test_composition_on_a_system_defined_here():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from sbrl.envs import ControlSystem, SafeControlEnv
+    from sbrl.evaluation import practical_lower_bound
+    from sbrl.model_fitting import collect_transitions, fit_model
+    from sbrl.objectives import SDEModelLoss
+
+    class Creep(ControlSystem):
+        """ds = (0.5 + u) dt + 0.1 dW from x near -1; Su: x >= 0; reward -|x - 0.2| pulls towards Su."""
+
+        def __init__(self):
+            spec = SafetySpec(1, Box([-1.1], [-0.9]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-3.0], [1.0]),
+                              reward=lambda s, a: -(s[..., 0] - 0.2).abs())
+            super().__init__(1, [-1.0], [1.0], dt=0.1, substeps=1, horizon=40, noise_std=[0.1],
+                             noise_per_substep=False, safety_spec=spec, state_names=("x",))
+
+        def dynamics(self, state, action):
+            return 0.5 + action
+
+    torch.manual_seed(0)
+    env = SafeControlEnv(Creep(), batch_size=64, seed=0)
+    policy = DeterministicPolicy.from_env(env, hidden=32)
+    with torch.no_grad():
+        policy.module.mlp[-1].bias.fill_(0.0)
+    before = evaluate_policy(env, policy, episodes=200, seed=1)
+
+    sde = NeuralSDE(1, 1, hidden=32, depth=2)
+    model_loss = SDEModelLoss(sde, dt=env.system.dt)
+    model = SDEModelEnv.from_env(env, sde, batch_size=None, seed=0)
+    barrier = SoftBarrier.from_spec(env.safety_spec, hidden=32, depth=2)
+    barrier_loss = BarrierLoss(barrier, model, policy, seed=0)
+    policy_loss = SoftBarrierPolicyLoss(policy, barrier, model, eta_weight=5.0)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(20_000))
+    opt_model = torch.optim.Adam(sde.parameters(), lr=1e-3)
+    opt_barrier = torch.optim.Adam(barrier.parameters(), lr=1e-3)
+    opt_policy = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(3):
+        buffer.extend(collect_transitions(env, frames=2560))
+        fit_model(model_loss, buffer, steps=300, optimizer=opt_model)
+        fit_barrier(barrier_loss, visited_state_sampler(model, policy, 512), steps=150, optimizer=opt_barrier)
+        for _ in range(60):
+            start = env.safety_spec.sample_initial(64)
+            out = policy_loss(TensorDict({"observation": start}, [64]))
+            opt_policy.zero_grad()
+            sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+            opt_policy.step()
+
+    after = evaluate_policy(env, policy, episodes=200, seed=1)
+    assert before.safe_rate < 0.5 and after.safe_rate > before.safe_rate + 0.4
+    bound = practical_lower_bound(env, model, policy, barrier, steps=300, safe_rate=after.safe_rate, seed=0)
+    assert bound.valid["practical"] and bound.valid["c_martingale"]
+    assert 0 < bound.lam_u <= 1 and len(bound.delta) == 1
+
+
+# -- evaluation hook on a stock TorchRL Trainer --------------------------------------------------------
+def test_safety_evaluation_hook_on_a_stock_trainer(tmp_path):
+    from torchrl.collectors import Collector
+    from torchrl.record.loggers.csv import CSVLogger
+    from torchrl.trainers import Trainer
+
+    from sbrl.evaluation import SafetyEvaluationHook
+
+    real, sde, model, policy, barrier = _pieces()
+    env = make("sde2d", batch_size=8, seed=0)
+    collector = Collector(env, policy, frames_per_batch=80, total_frames=240)
+    loss = SoftBarrierPolicyLoss(policy, barrier, model, horizon=5)
+    logger = CSVLogger(exp_name="hook", log_dir=str(tmp_path))
+    trainer = Trainer(
+        collector=collector, total_frames=240, frame_skip=1, optim_steps_per_batch=1, loss_module=loss,
+        optimizer=torch.optim.Adam(policy.parameters(), lr=1e-3), logger=logger, log_interval=1, progress_bar=False,
+    )
+    hook = SafetyEvaluationHook(env, policy, interval=2, episodes=50, seed=0)
+    hook.register(trainer)
+    trainer.train()
+    assert hook.count == 3 and hook.last is not None and 0 <= hook.last.safe_rate <= 1
+    logged = list(tmp_path.rglob("eval_safe_rate*")) + list(tmp_path.rglob("*safe_rate*"))
+    assert logged, f"nothing logged under {tmp_path}: {list(tmp_path.rglob('*'))}"
+    assert hook.state_dict() == {"count": 3}
+
+
+# -- statistics, sets and bounds ----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "k, n, low, high",
+    [(0, 10, 0.0, 1 - 0.025 ** (1 / 10)), (10, 10, 0.025 ** (1 / 10), 1.0), (500, 500, 0.025 ** (1 / 500), 1.0),
+     (5, 10, 0.187086, 0.812914), (3, 20, 0.032071, 0.378927)],
+)
+def test_clopper_pearson_known_values(k, n, low, high):
+    got = clopper_pearson(k, n)
+    assert got[0] == pytest.approx(low, abs=2e-6) and got[1] == pytest.approx(high, abs=2e-6)
+
+
+def test_c_martingale_bound():
+    assert c_martingale_bound(0.0, 0.0, 100, 1.0) == 1.0
+    assert c_martingale_bound(0.1, 0.001, 100, 0.5) == pytest.approx(1 - 0.2 / 0.5)
+    assert c_martingale_bound(0.9, 0.1, 100, 0.9) == 0.0
+
+
+UNSAFE_SETS = {
+    "box": (Box([-1.0, 1.2], [0.0, 1.7]), 2),
+    "half_line": (Product([Box([-math.inf], [-0.75], dims=(0,), sample_low=[-3.0])], state_dim=4), 4),
+    "cylinder": (Product([Ball([5.0, 0.0], 1.0, dims=(0, 1)), Box([-2.0], [5.0], dims=(2,))], state_dim=13), 13),
+    "point_sphere": (Product([Point([0.5], dims=(0,)), UnitSphere(dims=(1, 2))], state_dim=3), 3),
+}
+
+
+@pytest.mark.parametrize("name", list(UNSAFE_SETS))
+def test_dilated_set_contains_the_minkowski_sum_and_stays_lipschitz(name):
+    unsafe, d = UNSAFE_SETS[name]
+    g = torch.Generator().manual_seed(0)
+    delta = torch.rand(d, generator=g) * 0.5
+    big = unsafe.dilate(delta)
+    fill = torch.randn(4000, d, generator=g) * 3
+    inside = unsafe.sample(4000, g, fill=fill) if isinstance(unsafe, Product) else unsafe.sample(4000, g)
+    assert bool(unsafe.contains(inside).all())
+    pushed = inside + (2 * torch.rand(inside.shape, generator=g) - 1) * delta
+    assert bool(big.contains(pushed).all())
+    assert bool((big.margin(inside) >= unsafe.margin(inside) - 1e-6).all())
+    x, y = torch.randn(4000, d, generator=g) * 4, torch.randn(4000, d, generator=g) * 4
+    assert bool(((big.margin(x) - big.margin(y)).abs() <= (x - y).norm(dim=-1) + 1e-5).all())
+
+
+def test_dilated_spec_and_model_env_share_s0_and_the_sde():
+    real, sde, model, policy, barrier = _pieces()
+    enlarged = model.with_safety_spec(real.safety_spec.dilated([0.1, 0.1]), seed=1)
+    assert enlarged.sde is sde and enlarged.safety_spec.initial_set is real.safety_spec.initial_set
+    assert bool(enlarged.safety_spec.is_unsafe(torch.tensor([[0.05, 1.75]])).all())
+    assert not bool(real.safety_spec.is_unsafe(torch.tensor([[0.05, 1.75]])).any())
+
+
+# -- bad inputs -----------------------------------------------------------------------------------------
+def test_bad_inputs_give_clear_errors():
+    real, sde, model, policy, barrier = _pieces()
+    loss = BarrierLoss(barrier, model, policy)
+    with pytest.raises(MissingKeyError, match="BarrierLoss needs the key 'observation'"):
+        loss(TensorDict({"obs": torch.zeros(4, 2)}, [4]))
+    with pytest.raises(ValueError, match="input 'observation' holds 1 non-finite"):
+        loss(TensorDict({"observation": torch.tensor([[0.0, float("nan")], [0.0, 0.0]])}, [2]))
+    with pytest.raises(ValueError, match="last dimension must be 2"):
+        loss(TensorDict({"observation": torch.zeros(4, 3)}, [4]))
+    with pytest.raises(ValueError, match="samples=0 is invalid"):
+        GaussianExpectation(rule="monte_carlo", samples=0)
+    with pytest.raises(ValueError, match="rule='sobol' is not supported"):
+        GaussianExpectation(rule="sobol")
+    with pytest.raises(ValueError, match="lie_weight=-1.0 is invalid"):
+        BarrierLoss(barrier, model, policy, lie_weight=-1.0)
+    with pytest.raises(ValueError, match="eta_weight=nan is invalid"):
+        SoftBarrierPolicyLoss(policy, barrier, model, eta_weight=float("nan"))
+    with pytest.raises(ValueError, match="gamma=1.5 is invalid"):
+        SoftBarrierPolicyLoss(policy, barrier, model, gamma=1.5)
+    with pytest.raises(TypeError, match="barrier must be a sbrl.modules.SoftBarrier"):
+        BarrierLoss(nn.Linear(2, 1), model, policy)
+    with pytest.raises(TypeError, match="NeuralSDE interface"):
+        SDEModelEnv.from_env(real, nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="delta=.* is invalid"):
+        real.safety_spec.dilated([-0.1, 0.0])
+    with pytest.raises(ValueError, match="episodes=0 is invalid"):
+        evaluate_policy(real, policy, episodes=0)
+    with pytest.raises(TypeError, match="env must be a SafeControlEnv"):
+        evaluate_policy(model, policy, episodes=10)
