@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
 
-from sbrl._validation import check_finite, check_last_dim, check_positive_int
+from sbrl._validation import check_last_dim, check_positive_int
 from sbrl.envs.safety_spec import SafetySpec
 
 
@@ -100,8 +100,3 @@ class SoftBarrier(TensorDictModule):
         """``B(state)`` of shape ``(*batch, 1)`` from a ``(*batch, state_dim)`` tensor."""
         check_last_dim("barrier input", state, self.state_dim)
         return self.module(state)
-
-    def checked_value(self, state: torch.Tensor) -> torch.Tensor:
-        """:meth:`value` after checking that ``state`` is finite (for public entry points)."""
-        check_finite("barrier input", state)
-        return self.value(state)

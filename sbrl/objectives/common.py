@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from sbrl._validation import MissingKeyError, check_finite, check_last_dim, check_positive_float
+from sbrl._validation import MissingKeyError, check_finite, check_last_dim
 from sbrl.modules.expectation import GaussianExpectation
 
 
@@ -130,6 +130,6 @@ def masked_max(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "KeyedInputs", "check_fraction", "check_positive_float", "check_weight", "frozen", "masked_max", "masked_mean",
+    "KeyedInputs", "check_fraction", "check_weight", "frozen", "masked_max", "masked_mean",
     "policy_action", "supermartingale_increase", "total_loss",
 ]
