@@ -30,6 +30,7 @@ from sbrl._validation import check_positive_int
 from sbrl.barrier_fitting import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.envs.safe_control_env import SafeControlEnv
 from sbrl.objectives.barrier_loss import BarrierLoss
+from sbrl.objectives.common import masked_max
 from sbrl.stats import clopper_pearson
 
 
@@ -190,7 +191,7 @@ def practical_lower_bound(
         states = imagined_states(enlarged, policy, episodes)
         max_imagined = float(retrained.value(states).max())
         increase, _, outside = loss.increase(states)
-        c = max(float(increase[outside].max()) if bool(outside.any()) else 0.0, 0.0)
+        c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
     horizon = int(enlarged.horizon)
     bounds = dict(
         practical=max(0.0, 1.0 - max_imagined / lam_u),
