@@ -139,7 +139,9 @@ def fit_model(
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
     result = FitResult()
     guard = DivergenceGuard("model NLL", "lower the learning rate or check the data for outliers", explode_factor)
-    bar = tqdm(range(steps), desc="model", disable=not progress, leave=False)
+    # at most one redraw a second, postfix included: piped to a file (a Hydra log, a Slurm job) the
+    # bar stays readable instead of writing a postfix update per step
+    bar = tqdm(range(steps), desc="model", disable=not progress, leave=False, mininterval=1.0)
     for step in bar:
         out = loss(buffer.sample(batch_size))
         value = out["loss_model_nll"]
@@ -152,6 +154,6 @@ def fit_model(
             scheduler.step()
         result.nll.append(v)
         if progress:
-            bar.set_postfix(nll=f"{v:.3f}")
+            bar.set_postfix(nll=f"{v:.3f}", refresh=False)
     result.mse, result.pred_std = float(out["model_mse"]), float(out["model_pred_std"])
     return result

@@ -321,3 +321,14 @@ def test_state_dict_round_trip_with_weights_only_carries_normalisation(tmp_path)
     assert bool(restored.normalization_fitted)
     for x, y in zip(sde.transition(s, a, 0.1), restored.transition(s, a, 0.1)):
         assert torch.equal(x, y)
+
+
+def test_fit_model_progress_is_throttled_when_piped(capsys):
+    s = torch.randn(512, 1)
+    a = torch.randn(512, 1)
+    data = TensorDict({"observation": s, "action": a, ("next", "observation"): s + 0.1 * a}, [512])
+    buffer = ReplayBuffer(storage=LazyTensorStorage(1000))
+    buffer.extend(data)
+    fit_model(SDEModelLoss(NeuralSDE(1, 1, hidden=8, depth=1), dt=0.1), buffer, steps=400, batch_size=16, progress=True)
+    err = capsys.readouterr().err
+    assert "model" in err and err.count("nll=") <= 20, f"{err.count('nll=')} postfix updates for 400 steps"
