@@ -10,12 +10,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from sbrl._validation import MissingKeyError, check_finite, check_last_dim, check_positive_float
+from sbrl._validation import check_finite, check_last_dim, check_positive_float
 from sbrl.modules.neural_sde import NeuralSDE
+from sbrl.objectives.common import KeyedInputs
 from sbrl.stats import gaussian_nll
 
 
-class SDEModelLoss(LossModule):
+class SDEModelLoss(KeyedInputs, LossModule):
     """Negative log-likelihood of real transitions ``(s, a, s')`` under one Euler–Maruyama step.
 
     With one Euler substep over the control interval ``dt`` the model's transition density is
@@ -68,24 +69,14 @@ class SDEModelLoss(LossModule):
 
     def __init__(self, sde: NeuralSDE, dt: float):
         super().__init__()
+        self._set_in_keys()
         if not isinstance(sde, NeuralSDE):
             raise TypeError(f"sde must be a sbrl.modules.NeuralSDE, got {type(sde).__name__}.")
         self.sde = sde
         self.dt = check_positive_float("dt", dt)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
-    def get_input(self, tensordict: TensorDictBase, field: str) -> torch.Tensor:
-        """The input ``field`` (a name of :class:`_AcceptedKeys`) under its configured key; a clear error if absent."""
-        key = getattr(self.tensor_keys, field)
-        value = tensordict.get(key, None)
-        if value is None:
-            raise MissingKeyError(
-                f"SDEModelLoss needs the key {key!r} ({field}) in its input, which has keys "
-                f"{sorted(map(str, tensordict.keys(True, True)))}; set another with loss.set_keys({field}=...)."
-            )
-        return value
+        self._set_in_keys()
 
     def _terms(self, tensordict: TensorDictBase):
         state, action, next_state = (self.get_input(tensordict, k) for k in ("observation", "action", "next_observation"))
