@@ -28,25 +28,44 @@ def imagined_states(model_env, policy, episodes: int, horizon: int | None = None
     return states.reshape(-1, start.shape[-1])
 
 
-def visited_state_sampler(model_env, policy, batch_size: int, state_space_share: float = 0.25, episodes: int = 64, refresh: int = 50) -> Callable[[int], torch.Tensor]:
+def visited_state_sampler(
+    model_env,
+    policy,
+    batch_size: int,
+    state_space_share: float = 0.25,
+    episodes: int = 64,
+    refresh: int = 50,
+    replay_states: torch.Tensor | None = None,
+    replay_share: float = 0.0,
+) -> Callable[[int], torch.Tensor]:
     """A function ``step -> (batch_size, d)`` of visited states for barrier training.
 
     A share ``state_space_share`` is drawn uniformly from S (so the barrier is trained where the real
-    system may go); the rest from a pool of imagined states of ``policy`` rebuilt every ``refresh``
-    steps from ``episodes`` rollouts.
+    system may go), a share ``replay_share`` from ``replay_states`` (real states from the replay
+    buffer, ``(n, d)``); the rest from a pool of imagined states of ``policy`` rebuilt every
+    ``refresh`` steps from ``episodes`` rollouts.
     """
     batch_size = check_positive_int("batch_size", batch_size)
     share = check_fraction("state_space_share", state_space_share, low_open=False)
+    replay_share = check_fraction("replay_share", replay_share, low_open=False)
+    if share + replay_share > 1:
+        raise ValueError(f"state_space_share + replay_share = {share + replay_share} is invalid: expected at most 1.")
+    if replay_share and (replay_states is None or replay_states.shape[0] == 0):
+        raise ValueError(f"replay_share={replay_share} needs replay_states (real states, (n, d)); got none.")
     refresh = check_positive_int("refresh", refresh)
     n_space = int(round(share * batch_size))
+    n_replay = int(round(replay_share * batch_size))
     pool: list[torch.Tensor] = []
 
     def sample(step: int) -> torch.Tensor:
         if step % refresh == 0 or not pool:
             pool[:] = [imagined_states(model_env, policy, episodes)]
         parts = [model_env.safety_spec.sample_state_space(n_space, model_env.rng)] if n_space else []
-        if batch_size - n_space:
-            index = torch.randint(pool[0].shape[0], (batch_size - n_space,), generator=model_env.rng, device=pool[0].device)
+        if n_replay:
+            index = torch.randint(replay_states.shape[0], (n_replay,), generator=model_env.rng, device=replay_states.device)
+            parts.append(replay_states[index])
+        if batch_size - n_space - n_replay:
+            index = torch.randint(pool[0].shape[0], (batch_size - n_space - n_replay,), generator=model_env.rng, device=pool[0].device)
             parts.append(pool[0][index])
         return torch.cat(parts)
 

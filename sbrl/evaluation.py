@@ -179,7 +179,8 @@ def practical_lower_bound(
     """
     delta = model_mismatch(env, model_env, policy, seed=seed)
     enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
-    retrained = copy.deepcopy(barrier)
+    # a barrier pinned to 1 on Su is pinned on the enlarged Su instead
+    retrained = barrier.pinned_to(enlarged.safety_spec.unsafe_set) if barrier.unsafe_set is not None else copy.deepcopy(barrier)
     loss = BarrierLoss(retrained, enlarged, policy, seed=seed, **(loss_kwargs or {}))
     sampler = visited_state_sampler(enlarged, policy, batch_size)
     fit_barrier(loss, sampler, steps, lr=lr, progress=progress)

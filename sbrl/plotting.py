@@ -93,3 +93,45 @@ def save_figure(fig, path: str | Path) -> Path:
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+@torch.no_grad()
+def plot_barrier_levels(ax, barrier, spec, dims: tuple[int, int] = (0, 1), names: Sequence[str] = ("", ""), resolution: int = 200, title: str = "") -> None:
+    """Filled level sets of ``barrier`` over the box of the 2-D state space, with S0 and Su drawn."""
+    low, high = spec.state_box()
+    axes = [torch.linspace(float(low[d]), float(high[d]), resolution) for d in dims]
+    grid_x, grid_y = torch.meshgrid(*axes, indexing="xy")
+    states = torch.zeros(resolution * resolution, spec.state_dim)
+    states[:, dims[0]], states[:, dims[1]] = grid_x.reshape(-1), grid_y.reshape(-1)
+    values = barrier.value(states.to(low.device)).reshape(resolution, resolution).cpu()
+    levels = [0, 1e-3, 1e-2, 0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 0.95, 1.0001]
+    filled = ax.contourf(grid_x, grid_y, values, levels=levels, cmap="viridis")
+    ax.figure.colorbar(filled, ax=ax, label="B(s)")
+    draw_set(ax, spec.unsafe_set, dims, fill=False, ec="tab:red", lw=1.5, label="unsafe set")
+    draw_set(ax, spec.initial_set, dims, fill=False, ec="white", lw=1.5, label="initial set")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title(title, fontsize=9)
+
+
+def plot_series(ax, values: torch.Tensor, unsafe: torch.Tensor, ylabel: str, title: str = "", max_lines: int = 100) -> None:
+    """``(batch, time)`` series (for example B along trajectories); those of unsafe runs in red."""
+    values, unsafe = values.detach().cpu(), unsafe.detach().cpu()
+    for i in range(min(max_lines, values.shape[0])):
+        ax.plot(values[i], lw=0.6, alpha=0.5, color="tab:red" if bool(unsafe[i]) else "tab:blue")
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+
+
+def plot_curves(history: dict[str, list[float]], keys: Sequence[str], path: str | Path) -> Path | None:
+    """One panel per logged value in ``keys`` (those present in ``history``) against its log index."""
+    present = [k for k in keys if history.get(k)]
+    if not present:
+        return None
+    fig, axes = plt.subplots(1, len(present), figsize=(3.2 * len(present), 2.8), squeeze=False)
+    for ax, key in zip(axes[0], present):
+        ax.plot(range(1, len(history[key]) + 1), history[key], marker=".")
+        ax.set_xlabel("logged iteration")
+        ax.set_title(key, fontsize=9)
+    return save_figure(fig, path)

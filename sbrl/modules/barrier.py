@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
 
-from sbrl._validation import check_last_dim, check_positive_int
+from sbrl._validation import check_bool, check_last_dim, check_positive_int
 from sbrl.envs.safety_spec import SafetySpec
 
 
@@ -23,10 +25,12 @@ class BarrierNetwork(nn.Module):
         hidden (int): width. Default 64.
         depth (int): hidden layers. Default 3.
         activation (type): activation class. Default ``nn.Softplus`` (the authors' choice).
+        unsafe_set (StateSet, optional): pin ``B = 1`` on this set (see :class:`SoftBarrier`).
     """
 
-    def __init__(self, low, high, hidden: int = 64, depth: int = 3, activation: type[nn.Module] = nn.Softplus):
+    def __init__(self, low, high, hidden: int = 64, depth: int = 3, activation: type[nn.Module] = nn.Softplus, unsafe_set=None):
         super().__init__()
+        self.pin(unsafe_set)
         low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
         high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
         if low.shape != high.shape or not bool(torch.isfinite(low).all() and torch.isfinite(high).all() and (low <= high).all()):
@@ -41,8 +45,16 @@ class BarrierNetwork(nn.Module):
             activation_class=activation,
         )
 
+    def pin(self, unsafe_set) -> None:
+        """Pin ``B = 1`` on ``unsafe_set`` (``None``: no pinning). The set is not part of the state_dict."""
+        # a plain attribute, not a submodule: the set belongs to the task, not to the learned weights
+        object.__setattr__(self, "unsafe_set", unsafe_set)
+
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.mlp((state - self.center) / self.half_width))
+        b = torch.sigmoid(self.mlp((state - self.center) / self.half_width))
+        if self.unsafe_set is not None:
+            b = torch.where(self.unsafe_set.contains(state).unsqueeze(-1), torch.ones_like(b), b)
+        return b
 
 
 class SoftBarrier(TensorDictModule):
@@ -52,6 +64,11 @@ class SoftBarrier(TensorDictModule):
     be small on S0, near 1 on Su and a supermartingale along the model's dynamics, so that
     ``max B on S0 / min B on Su`` bounds the probability of ever entering Su. :meth:`value` is the
     same function on plain tensors (what the losses call, without TensorDict overhead).
+
+    With ``unsafe_set`` given (``from_spec(spec, pin_unsafe=True)``), B is 1 on Su by construction
+    (lam_u = 1): the unsafe term of the loss vanishes, the supermartingale condition counts next
+    states in Su as 1 (the stopped process), and the bound is ``max B on S0`` alone, with no
+    trade-off between a small B on S0 and a large one on Su for the optimiser to balance.
 
     Args:
         state_dim (int): size of the state.
@@ -79,18 +96,38 @@ class SoftBarrier(TensorDictModule):
         activation: type[nn.Module] = nn.Softplus,
         in_key: NestedKey = "observation",
         out_key: NestedKey = "barrier",
+        unsafe_set=None,
     ):
-        net = BarrierNetwork(low, high, hidden=hidden, depth=depth, activation=activation)
+        net = BarrierNetwork(low, high, hidden=hidden, depth=depth, activation=activation, unsafe_set=unsafe_set)
         if net.state_dim != check_positive_int("state_dim", state_dim):
             raise ValueError(f"the barrier's box has {net.state_dim} coordinates but state_dim={state_dim}.")
         super().__init__(net, in_keys=[in_key], out_keys=[out_key])
         self.state_dim = net.state_dim
 
     @classmethod
-    def from_spec(cls, spec: SafetySpec, **kwargs) -> "SoftBarrier":
-        """A barrier normalised by the box of the spec's state space S."""
+    def from_spec(cls, spec: SafetySpec, pin_unsafe: bool = False, **kwargs) -> "SoftBarrier":
+        """A barrier normalised by the box of the spec's state space S (pinned to 1 on its Su with ``pin_unsafe``).
+
+        Example:
+            >>> from sbrl.envs import make
+            >>> spec = make("sde2d").safety_spec
+            >>> barrier = SoftBarrier.from_spec(spec, pin_unsafe=True, hidden=8)
+            >>> barrier.value(torch.tensor([[-0.5, 1.5], [0.0, 0.0]])).squeeze(-1)[0].item()
+            1.0
+        """
         low, high = spec.state_box()
-        return cls(spec.state_dim, low, high, **kwargs)
+        return cls(spec.state_dim, low, high, unsafe_set=spec.unsafe_set if check_bool("pin_unsafe", pin_unsafe) else None, **kwargs)
+
+    @property
+    def unsafe_set(self):
+        """The set B is pinned to 1 on, or ``None``."""
+        return self.module.unsafe_set
+
+    def pinned_to(self, unsafe_set) -> "SoftBarrier":
+        """A copy of this barrier (same weights) pinned to 1 on ``unsafe_set``."""
+        out = copy.deepcopy(self)
+        out.module.pin(unsafe_set)
+        return out
 
     @property
     def net(self) -> BarrierNetwork:

@@ -1,0 +1,27 @@
+# The soft-barrier method (Wang et al., ICML 2023), sections 1 to 3 of the method spec.
+name: soft_barrier
+exploration_std: 0.1        # collector's Gaussian action noise, as a fraction of the action half-range
+
+barrier:                    # sbrl.objectives.BarrierLoss (+ the barrier's pinning)
+  pin_unsafe: false         # true: B = 1 on Su by construction (lam_u = 1), see SoftBarrier
+  initial_weight: 1.0
+  unsafe_weight: 1.0
+  lie_weight: 1.0
+  lie_margin: 0.0
+  lie_tolerance: 1.0e-4
+  adaptive_lie_weight: true
+  lie_weight_growth: 1.02
+  lie_weight_max: 1.0e4
+  num_initial: 256
+  num_unsafe: 256
+  unsafe_loss: log
+
+policy:                     # sbrl.objectives.SoftBarrierPolicyLoss
+  eta_weight: 1.0
+  lie_weight: 1.0
+  lie_margin: 0.0
+  gamma: 1.0
+  temperature: 50.0
+
+expectation:                # sbrl.modules.GaussianExpectation: E[B(s') | s] of the model's step
+  rule: quadrature

@@ -1,0 +1,51 @@
+# sbrl-train: Algorithm 1 of the soft-barrier method (section 4 of the method spec) on one system.
+#   sbrl-train                                   # env=sde2d algo=soft_barrier logger=csv
+#   sbrl-train env=cartpole seed=1
+#   sbrl-train -m seed=0,1,2 env=sde2d,cartpole  # Hydra multirun: one job (and directory) per combination
+#   sbrl-train hydra.run.dir=runs/x              # rerunning in the same directory resumes its checkpoint
+defaults:
+  - env: sde2d              # conf/env/<system>.yaml: the real env, network sizes, loop sizes
+  - algo: soft_barrier      # conf/algo/<method>.yaml: the method's weights and exploration
+  - logger: csv             # TorchRL's logger configs: csv (default), tensorboard, wandb; or none
+  - optional tuning: ${algo}_${env}   # conf/tuning/<algo>_<env>.yaml: a method's settings for one system
+  - _self_
+
+# ---- run ----
+seed: 0                     # seeds everything: networks, real data, model noise, evaluations
+device: cpu                 # where the envs, networks and buffers live (cpu, cuda, cuda:1, ...)
+progress: true              # tqdm bar of the trainer (s_e and eta in its description)
+plots: true                 # trajectories.png, barrier.png, curves.png in the run directory
+logger:                     # fields of TorchRL's CSVLoggerConfig / TensorboardLoggerConfig / WandbLoggerConfig
+  exp_name: ${env.real.name}_${algo.name}_seed${seed}   # log_dir is set to <run dir>/logs
+
+# ---- evaluation during training (only to select the reported policy) ----
+evaluation:
+  every: 1                  # evaluate every E outer iterations
+  episodes: 500             # real trajectories per evaluation
+
+# ---- the reported policy ----
+selection:
+  rule: best                # last | best (highest J among evaluations with s_e >= min_safe_rate)
+  min_safe_rate: 0.999
+
+# ---- final measurement, on fresh evaluation seeds after the selection ----
+final:
+  episodes: 500             # N_eval of the paper's Table 1
+bound:                      # the practical bound: Su dilated by Delta, barrier retrained with policy and model frozen
+  steps: 1000
+  episodes: 200             # imagined rollouts the bound's maximum is taken over
+  batch_size: 1024
+
+# ---- checkpoints ----
+checkpoint:
+  every: 1                  # iterations between checkpoints (written atomically, loaded weights_only)
+  file: checkpoint.pt
+
+hydra:
+  run:
+    dir: outputs/train/${env.real.name}/${algo.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${env.real.name}_${algo.name}_seed${seed}
+  job:
+    chdir: false

@@ -1,0 +1,105 @@
+"""The rule, fixed in the config, that picks the reported policy among a run's evaluated ones."""
+
+from __future__ import annotations
+
+import copy
+
+from torchrl.trainers import TrainerHookBase
+
+from sbrl.objectives.common import check_fraction
+
+SELECTION_RULES = ("last", "best")
+
+
+class PolicySelection(TrainerHookBase):
+    """Keep the policy (and barrier) that a fixed rule selects from the training-time evaluations.
+
+    * ``"last"``: the policy after the last iteration.
+    * ``"best"``: among evaluations with ``safe_rate >= min_safe_rate`` the one with the highest
+      mean return; if none reaches it, the highest safe rate (ties: the higher return).
+
+    Registered at ``"post_steps_log"`` after a :class:`~sbrl.evaluation.SafetyEvaluationHook`,
+    whose ``last`` evaluation it reads whenever that hook evaluated in the same iteration. The
+    training-time evaluations only choose; the reported numbers are measured afterwards on fresh
+    evaluation seeds, so the choice does not inflate them. Its ``state_dict`` carries the chosen
+    weights, so a resumed run keeps its choice.
+
+    Args:
+        evaluation (SafetyEvaluationHook): the hook whose evaluations are compared.
+        policy, barrier: the trained networks (copied when selected).
+        rule (str): ``"last"`` or ``"best"``.
+        min_safe_rate (float in [0, 1]): the safe rate a ``"best"`` candidate must reach.
+
+    Example:
+        >>> from types import SimpleNamespace
+        >>> from torch import nn
+        >>> evaluation = SimpleNamespace(last=SimpleNamespace(safe_rate=1.0, return_mean=-70.0))
+        >>> selection = PolicySelection(evaluation, nn.Linear(2, 1), nn.Linear(2, 1), rule="best")
+        >>> selection()
+        {'selected_iteration': 0.0}
+        >>> selection.iteration, selection.score
+        (0, (1, -70.0))
+    """
+
+    def __init__(self, evaluation, policy, barrier, rule: str = "last", min_safe_rate: float = 0.999):
+        if rule not in SELECTION_RULES:
+            raise ValueError(f"selection rule {rule!r} is unknown; choose one of {SELECTION_RULES}.")
+        self.evaluation = evaluation
+        self.policy, self.barrier = policy, barrier
+        self.rule = rule
+        self.min_safe_rate = check_fraction("min_safe_rate", min_safe_rate, low_open=False)
+        self.calls = 0
+        self._seen = None  # the evaluation result last compared (each evaluation is a new object)
+        self.iteration: int | None = None
+        self.score: tuple | None = None
+        self.policy_state: dict | None = None
+        self.barrier_state: dict | None = None
+
+    def _score(self, result) -> tuple:
+        if result.safe_rate >= self.min_safe_rate:
+            return (1, float(result.return_mean))
+        return (0, float(result.safe_rate), float(result.return_mean))
+
+    def __call__(self, batch=None) -> dict | None:
+        iteration, self.calls = self.calls, self.calls + 1
+        evaluated = self.evaluation.last is not None and self.evaluation.last is not self._seen
+        self._seen = self.evaluation.last
+        if self.rule == "last":
+            take = True
+        elif not evaluated:
+            return None
+        else:
+            score = self._score(self.evaluation.last)
+            take = self.score is None or score > self.score
+            if take:
+                self.score = score
+        if take:
+            self.iteration = iteration
+            self.policy_state = copy.deepcopy(self.policy.state_dict())
+            self.barrier_state = copy.deepcopy(self.barrier.state_dict())
+        return {"selected_iteration": float(self.iteration)}
+
+    def restore(self) -> int:
+        """Load the selected weights into the policy and barrier; returns the selected iteration."""
+        if self.policy_state is None:
+            raise RuntimeError("no policy was selected yet: the run has not finished an iteration.")
+        self.policy.load_state_dict(self.policy_state)
+        self.barrier.load_state_dict(self.barrier_state)
+        return int(self.iteration)
+
+    def register(self, trainer, name: str = "policy_selection") -> None:
+        trainer.register_module(name, self)
+        trainer.register_op("post_steps_log", self)
+
+    def state_dict(self) -> dict:
+        return {
+            "calls": self.calls, "iteration": self.iteration,
+            "score": list(self.score) if self.score is not None else None,
+            "policy": self.policy_state, "barrier": self.barrier_state,
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.calls = int(state_dict["calls"])
+        self.iteration = state_dict["iteration"]
+        self.score = tuple(state_dict["score"]) if state_dict["score"] is not None else None
+        self.policy_state, self.barrier_state = state_dict["policy"], state_dict["barrier"]

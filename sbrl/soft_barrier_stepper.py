@@ -1,0 +1,230 @@
+"""The optimisation of one outer iteration of Algorithm 1, as a TorchRL ``OptimizationStepper``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import ReplayBuffer
+from torchrl.trainers import OptimizationStepper
+
+from sbrl._validation import check_positive_float, check_positive_int
+from sbrl.barrier_fitting import fit_barrier, visited_state_sampler
+from sbrl.model_fitting import DivergenceGuard, fit_model
+from sbrl.objectives.barrier_loss import BarrierLoss
+from sbrl.objectives.common import check_fraction, total_loss
+from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
+from sbrl.objectives.sde_model_loss import SDEModelLoss
+
+
+@dataclass
+class PhaseSizes:
+    """How much each phase of an outer iteration does (the loop sizes of ``conf/env/*.yaml``).
+
+    Args:
+        model_steps: gradient steps of the model's likelihood per iteration (K_model).
+        model_batch_size: replayed transitions per model step.
+        model_lr: Adam learning rate of the model.
+        model_lr_decay: exponential decay of the model's learning rate per step (1: none).
+        barrier_steps: barrier steps per iteration (K_barrier).
+        barrier_batch_size: visited states per barrier step.
+        barrier_lr: Adam learning rate of the barrier.
+        state_space_share: share of the barrier's visited states drawn uniformly from S.
+        replay_share: share drawn from the real states in the replay buffer.
+        imagined_episodes: imagined rollouts in the barrier's pool of visited states.
+        policy_steps: policy steps per iteration (K_policy).
+        policy_batch_size: imagined rollouts (start states from S0) per policy step.
+        policy_lr: Adam learning rate of the policy.
+        policy_grad_clip: largest gradient norm of a policy step.
+    """
+
+    model_steps: int = 200
+    model_batch_size: int = 512
+    model_lr: float = 1e-3
+    model_lr_decay: float = 0.997
+    barrier_steps: int = 200
+    barrier_batch_size: int = 512
+    barrier_lr: float = 1e-3
+    state_space_share: float = 0.25
+    replay_share: float = 0.25
+    imagined_episodes: int = 64
+    policy_steps: int = 20
+    policy_batch_size: int = 64
+    policy_lr: float = 3e-3
+    policy_grad_clip: float = 10.0
+
+    def __post_init__(self):
+        for name in ("model_steps", "model_batch_size", "barrier_steps", "barrier_batch_size", "imagined_episodes", "policy_steps", "policy_batch_size"):
+            check_positive_int(name, getattr(self, name))
+        for name in ("model_lr", "barrier_lr", "policy_lr", "policy_grad_clip"):
+            check_positive_float(name, getattr(self, name))
+        check_fraction("model_lr_decay", self.model_lr_decay)
+        check_fraction("state_space_share", self.state_space_share, low_open=False)
+        check_fraction("replay_share", self.replay_share, low_open=False)
+        if self.state_space_share + self.replay_share > 1:
+            raise ValueError(
+                f"state_space_share + replay_share = {self.state_space_share + self.replay_share} is invalid: "
+                "expected at most 1 (the rest of the barrier's states are imagined)."
+            )
+
+
+def derived_seed(seed: int, *parts: int) -> int:
+    """A seed for one piece of one iteration, a fixed function of the run's ``seed`` and ``parts``.
+
+    Example:
+        >>> derived_seed(0, 3) == derived_seed(0, 3) != derived_seed(0, 4)
+        True
+    """
+    value = int(seed) & 0xFFFFFFFF
+    for part in parts:
+        value = (value * 1_000_003 + int(part) + 0x9E3779B9) % (2**61 - 1)
+    return value
+
+
+class SoftBarrierStepper(OptimizationStepper):
+    """The three learning phases of one outer iteration of Algorithm 1 (method spec, section 4).
+
+    Registered as the ``optimization_stepper`` of a stock TorchRL :class:`~torchrl.trainers.Trainer`
+    with ``optim_steps_per_batch=1``: each collected batch (one outer iteration; the replay buffer is
+    extended by a ``batch_process`` hook before this runs) triggers one :meth:`step`, which
+
+    1. fits the model for ``model_steps`` likelihood steps on the accumulated replay buffer
+       (:func:`~sbrl.model_fitting.fit_model`; only the model moves);
+    2. trains the barrier for ``barrier_steps`` steps on imagined, replayed and S-sampled states
+       (:func:`~sbrl.barrier_fitting.fit_barrier`; model and policy frozen by the loss);
+    3. updates the policy for ``policy_steps`` steps by backpropagation through the model
+       (:class:`~sbrl.objectives.SoftBarrierPolicyLoss`; model and barrier frozen),
+
+    and returns the phases' last diagnostics, which the trainer logs. The random streams of
+    iteration ``k`` are re-seeded from ``(seed, k)`` first, so a run resumed from a checkpoint draws
+    what the uninterrupted run drew. Its ``state_dict`` carries the three losses (networks and
+    buffers such as the lie weight and J_scale), the three optimisers and the iteration count.
+
+    Args:
+        model_loss (SDEModelLoss): the model's likelihood.
+        barrier_loss (BarrierLoss): the barrier's loss.
+        policy_loss (SoftBarrierPolicyLoss): the policy's objective.
+        replay_buffer (ReplayBuffer): the accumulated real transitions.
+        sizes (PhaseSizes): the loop sizes.
+        seed (int): the run's seed.
+        explode_factor (float): divergence threshold of every phase (see ``DivergenceGuard``).
+
+    Example:
+        >>> from torchrl.data import LazyTensorStorage
+        >>> from sbrl.envs import SDEModelEnv, make
+        >>> from sbrl.model_fitting import collect_transitions
+        >>> from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
+        >>> real = make("sde2d", batch_size=8, seed=0)
+        >>> model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), batch_size=None, seed=0)
+        >>> policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(10_000)); _ = rb.extend(collect_transitions(real, 800))
+        >>> sizes = PhaseSizes(model_steps=5, barrier_steps=5, policy_steps=2, policy_batch_size=4, imagined_episodes=4)
+        >>> stepper = SoftBarrierStepper(SDEModelLoss(model.sde, dt=model.dt), BarrierLoss(barrier, model, policy),
+        ...     SoftBarrierPolicyLoss(policy, barrier, model, horizon=10), rb, sizes, seed=0)
+        >>> metrics = stepper.step(None, None)
+        >>> stepper.iteration, sorted(metrics.keys())[:3]
+        (1, ['barrier/eta_hat', 'barrier/lie_max', 'barrier/lie_stderr'])
+    """
+
+    def __init__(
+        self,
+        model_loss: SDEModelLoss,
+        barrier_loss: BarrierLoss,
+        policy_loss: SoftBarrierPolicyLoss,
+        replay_buffer: ReplayBuffer,
+        sizes: PhaseSizes | None = None,
+        seed: int = 0,
+        explode_factor: float = 1e3,
+    ):
+        for name, value, cls in (
+            ("model_loss", model_loss, SDEModelLoss),
+            ("barrier_loss", barrier_loss, BarrierLoss),
+            ("policy_loss", policy_loss, SoftBarrierPolicyLoss),
+        ):
+            if not isinstance(value, cls):
+                raise TypeError(f"{name} must be a {cls.__name__}, got {type(value).__name__}.")
+        self.model_loss, self.barrier_loss, self.policy_loss = model_loss, barrier_loss, policy_loss
+        self.replay_buffer = replay_buffer
+        self.sizes = sizes if sizes is not None else PhaseSizes()
+        self.seed = int(seed)
+        self.explode_factor = check_positive_float("explode_factor", explode_factor)
+        self.model_env = barrier_loss.model_env
+        s = self.sizes
+        self.model_optimizer = torch.optim.Adam(model_loss.sde.parameters(), lr=s.model_lr)
+        self.model_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.model_optimizer, gamma=s.model_lr_decay)
+        self.barrier_optimizer = torch.optim.Adam(barrier_loss.barrier.parameters(), lr=s.barrier_lr)
+        self.policy_optimizer = torch.optim.Adam(policy_loss.policy.parameters(), lr=s.policy_lr)
+        self.iteration = 0
+
+    def _reseed(self) -> None:
+        torch.manual_seed(derived_seed(self.seed, self.iteration, 0))
+        self.model_env.rng.manual_seed(derived_seed(self.seed, self.iteration, 1))
+        self.barrier_loss.generator.manual_seed(derived_seed(self.seed, self.iteration, 2))
+
+    def step(self, trainer, sub_batch: TensorDictBase | None) -> TensorDict:
+        """Run the three phases once; ``sub_batch`` is unused (the phases read the replay buffer)."""
+        self._reseed()
+        s = self.sizes
+        fit = fit_model(
+            self.model_loss, self.replay_buffer, s.model_steps, s.model_batch_size,
+            optimizer=self.model_optimizer, scheduler=self.model_scheduler, explode_factor=self.explode_factor,
+        )
+        metrics = {"model/nll": fit.nll[-1], "model/mse": fit.mse, "model/pred_std": fit.pred_std}
+
+        policy = self.policy_loss.policy
+        replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None
+        sampler = visited_state_sampler(
+            self.model_env, policy, s.barrier_batch_size, s.state_space_share, s.imagined_episodes,
+            replay_states=replayed, replay_share=s.replay_share,
+        )
+        barrier = fit_barrier(
+            self.barrier_loss, sampler, s.barrier_steps, optimizer=self.barrier_optimizer, explode_factor=self.explode_factor
+        )
+        metrics.update({f"barrier/{k}": v for k, v in barrier.last.items()})
+        metrics["barrier/loss"] = barrier.loss[-1]
+
+        metrics.update({f"policy/{k}": v for k, v in self._policy_phase().items()})
+        self.iteration += 1
+        return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
+
+    def _policy_phase(self) -> dict:
+        s, loss = self.sizes, self.policy_loss
+        guard = DivergenceGuard("policy loss", "lower policy_lr or the policy loss weights", self.explode_factor)
+        spec = self.model_env.safety_spec
+        for step in range(s.policy_steps):
+            start = spec.sample_initial(s.policy_batch_size, self.model_env.rng)
+            out = loss(TensorDict({loss.tensor_keys.observation: start}, batch_size=[s.policy_batch_size]))
+            total = total_loss(out)
+            value = float(total.detach())
+            guard.check(value, step)
+            self.policy_optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(loss.policy.parameters(), s.policy_grad_clip)
+            self.policy_optimizer.step()
+        result = {k: float(out[k].detach()) for k in out.keys()}
+        result["loss"] = value
+        return result
+
+    def state_dict(self) -> dict:
+        return {
+            "iteration": self.iteration,
+            "model_loss": self.model_loss.state_dict(),
+            "barrier_loss": self.barrier_loss.state_dict(),
+            "policy_loss": self.policy_loss.state_dict(),
+            "model_optimizer": self.model_optimizer.state_dict(),
+            "model_scheduler": self.model_scheduler.state_dict(),
+            "barrier_optimizer": self.barrier_optimizer.state_dict(),
+            "policy_optimizer": self.policy_optimizer.state_dict(),
+            "sizes": asdict(self.sizes),
+        }
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        if state_dict["sizes"] != asdict(self.sizes):
+            raise ValueError(
+                f"the checkpoint was written with loop sizes {state_dict['sizes']}, not {asdict(self.sizes)}; "
+                "resume with the configuration it was written with, or start in a new directory."
+            )
+        self.iteration = int(state_dict["iteration"])
+        for name in ("model_loss", "barrier_loss", "policy_loss", "model_optimizer", "model_scheduler", "barrier_optimizer", "policy_optimizer"):
+            getattr(self, name).load_state_dict(state_dict[name])
