@@ -184,12 +184,12 @@ class SoftBarrierAlgorithm:
     @staticmethod
     def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> TrainingRun:
         net, algo = cfg.env.networks, cfg.algo
+        torch.manual_seed(derived_seed(cfg.seed, 7))  # the networks' initial weights
         real = make_real_env(cfg)
         device = real.device
         system = real.system
         sde = NeuralSDE(system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth).to(device)
         model_env = SDEModelEnv.from_env(real, sde, batch_size=None, device=device, seed=derived_seed(cfg.seed, 6))
-        torch.manual_seed(derived_seed(cfg.seed, 7))  # the networks' initial weights
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth).to(device)
         barrier = SoftBarrier.from_spec(
             real.safety_spec, pin_unsafe=algo.barrier.pin_unsafe, hidden=net.barrier_hidden, depth=net.barrier_depth

@@ -1,0 +1,169 @@
+"""sbrl-train: the Hydra app of Algorithm 1 (short smoke configurations; full runs live in benchmarks/)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from sbrl.checkpointing import load_checkpoint
+from sbrl.model_fitting import TrainingDivergedError
+from sbrl.train import CONFIG_DIR, run_training
+
+# a run of a few seconds: 2 iterations of 8 trajectories, a handful of steps per phase
+TINY = [
+    "env.iterations=2", "env.real.batch_size=8", "env.loop.model_steps=10", "env.loop.barrier_steps=10",
+    "env.loop.barrier_batch_size=64", "env.loop.policy_steps=2", "env.loop.policy_batch_size=8",
+    "env.loop.imagined_episodes=4", "env.networks.model_hidden=32", "bound.steps=10", "bound.episodes=10",
+    "bound.batch_size=64", "evaluation.episodes=20", "final.episodes=20", "progress=false",
+]
+
+
+def train_config(*overrides):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        return compose("train", overrides=TINY + list(overrides))
+
+
+def without_timing(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if k not in ("timing", "config")}
+
+
+def test_default_config_trains_sde2d_with_the_soft_barrier():
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train")
+    assert cfg.env.real.name == "sde2d" and cfg.algo.name == "soft_barrier" and cfg.logger._target_.endswith("CSVLogger")
+    assert cfg.final.episodes == 500 and cfg.selection.rule in ("last", "best")
+
+
+def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
+    metrics = run_training(train_config("plots=true"), tmp_path)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["real_env_steps"] == 2 * 8 * 100 == metrics["real_env_steps"]
+    assert 0 <= saved["safe_rate"] <= 1 and saved["safe_rate_ci"][0] <= saved["safe_rate"] <= saved["safe_rate_ci"][1]
+    assert {"practical", "c_martingale", "delta", "valid"} <= set(saved["bound"])
+    assert saved["config"]["env"]["real"]["name"] == "sde2d" and saved["timing"]["train_seconds"] > 0
+    for name in ("trajectories.png", "barrier.png", "curves.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+    csvs = {p.name for p in (tmp_path / "logs").rglob("*.csv")}
+    assert {"safe_rate.csv", "eta_hat.csv", "nll.csv", "imagined_return.csv"} <= csvs
+    state = load_checkpoint(tmp_path / "checkpoint.pt")  # weights_only
+    assert state["trainer"]["collected_frames"] == 1600
+    assert state["trainer"]["modules"]["replay"]["size"] == 1600
+    stepper = state["trainer"]["modules"]["optimization_stepper"]
+    assert stepper["iteration"] == 2 and "lie_weight" in stepper["barrier_loss"]
+    assert stepper["policy_optimizer"]["state"], "the optimiser's moments are saved"
+
+
+def test_same_seed_gives_the_same_metrics_and_another_seed_does_not(tmp_path):
+    a = run_training(train_config("seed=3"), tmp_path / "a")
+    b = run_training(train_config("seed=3"), tmp_path / "b")
+    c = run_training(train_config("seed=4"), tmp_path / "c")
+    assert without_timing(a) == without_timing(b)
+    assert without_timing(a) != without_timing(c)
+
+
+def test_rerunning_a_finished_directory_reports_the_same_metrics(tmp_path):
+    first = run_training(train_config(), tmp_path)
+    again = run_training(train_config(), tmp_path)
+    assert without_timing(first) == without_timing(again)
+
+
+def _train_command(run_dir: Path, *overrides) -> list[str]:
+    return [sys.executable, "-m", "sbrl.train", f"hydra.run.dir={run_dir}", *TINY, "env.iterations=4", *overrides]
+
+
+def test_a_killed_run_resumes_and_ends_with_the_uninterrupted_metrics(tmp_path):
+    killed, straight = tmp_path / "killed", tmp_path / "straight"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(_train_command(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not (killed / "checkpoint.pt").exists():
+        assert proc.poll() is None, "the run ended before its first checkpoint"
+        assert time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "metrics.json").exists(), "the run was killed mid-way"
+    done = load_checkpoint(killed / "checkpoint.pt")["trainer"]["collected_frames"]
+    assert 0 < done < 4 * 800
+    resumed = subprocess.run(_train_command(killed), env=env, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resuming from" in resumed.stdout
+    subprocess.run(_train_command(straight), env=env, capture_output=True, timeout=600, check=True)
+    a = json.loads((killed / "metrics.json").read_text())
+    b = json.loads((straight / "metrics.json").read_text())
+    assert without_timing(a) == without_timing(b)
+
+
+def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    cmd = [sys.executable, "-m", "sbrl.train", "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+           f"hydra.sweep.dir={tmp_path}", "seed=0,1", *TINY, "env.iterations=1", "bound.steps=5"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    found = sorted(tmp_path.rglob("metrics.json"))
+    assert len(found) == 2 and len({p.parent for p in found}) == 2
+    assert sorted(json.loads(p.read_text())["seed"] for p in found) == [0, 1]
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("env=pendulum", "pendulum"),
+        ("env.real.name=pendulum", "env.real.name='pendulum' is unknown"),
+        ("env.iterations=0", "env.iterations=0 is invalid"),
+        ("evaluation.every=5", "evaluation.every=5 is larger than env.iterations=2"),
+        ("selection.rule=luckiest", "selection.rule='luckiest' is unknown"),
+        ("env.loop.replay_share=0.9", "state_space_share \\+ replay_share"),
+        ("env.loop.model_lr=-1", "model_lr"),
+        ("device=gpu7", "device='gpu7' is invalid"),
+        ("seed=-1", "seed=-1 is invalid"),
+    ],
+)
+def test_impossible_config_is_rejected_before_training(tmp_path, override, message):
+    from hydra.errors import HydraException
+
+    with pytest.raises((ValueError, HydraException), match=message):
+        run_training(train_config(override), tmp_path)
+    assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def test_a_diverging_run_stops_clearly_and_keeps_its_last_good_checkpoint(tmp_path, monkeypatch):
+    import sbrl.soft_barrier_stepper as stepper_module
+
+    real_fit, calls = stepper_module.fit_model, []
+
+    def fit_then_diverge(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise TrainingDivergedError("model NLL diverged at step 3: nan.")
+        return real_fit(*args, **kwargs)
+
+    monkeypatch.setattr(stepper_module, "fit_model", fit_then_diverge)
+    with pytest.raises(TrainingDivergedError, match="last good checkpoint is .*checkpoint.pt"):
+        run_training(train_config(), tmp_path)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["collected_frames"] == 800
+
+
+def test_sbrl_env_config_composes_with_torchrl_collector_config():
+    from torchrl.trainers.algorithms.configs.collectors import CollectorConfig
+
+    from sbrl.configs import SafeControlEnvConfig, register_configs
+
+    register_configs()
+    cfg = OmegaConf.structured(
+        CollectorConfig(create_env_fn=SafeControlEnvConfig(name="cartpole", batch_size=4, seed=0), frames_per_batch=40, total_frames=40)
+    )
+    collector = instantiate(cfg)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.numel() == 40 and batch["next", "observation"].shape[-1] == 4
+    assert torch.isfinite(batch["next", "unsafe_margin"]).all()
