@@ -35,6 +35,11 @@ bound:                      # the practical bound: Su dilated by Delta, barrier 
   steps: 1000
   episodes: 200             # imagined rollouts the bound's maximum is taken over
   batch_size: 1024
+  state_space_share: 0.25   # share of the retraining states drawn from S (the rest imagined)
+  pin_unsafe: true          # the retrained copy is 1 on the enlarged Su (lam_u = 1), see practical_lower_bound
+  loss:                     # BarrierLoss settings of the retraining, over algo.barrier's
+    lie_weight: 10.0
+    adaptive_lie_weight: false
 
 # ---- checkpoints ----
 checkpoint:

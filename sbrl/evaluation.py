@@ -19,7 +19,6 @@
 
 from __future__ import annotations
 
-import copy
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -165,6 +164,8 @@ def practical_lower_bound(
     safe_rate: float | None = None,
     lr: float = 1e-3,
     loss_kwargs: dict | None = None,
+    pin_unsafe: bool | None = None,
+    state_space_share: float = 0.25,
     progress: bool = False,
 ) -> PracticalBound:
     """The paper's practical safety lower bound, with Ville's and the c-martingale bound beside it.
@@ -176,13 +177,21 @@ def practical_lower_bound(
     (max B over the imagined states) and ``c`` (the largest increase of E[B] outside the enlarged
     Su). ``valid`` says for each bound whether it is at most ``safe_rate`` (the measured s_e, when
     given): a bound above s_e is flagged, not hidden.
+
+    With ``pin_unsafe=True`` the retrained copy is pinned to 1 on the enlarged Su (lam_u = 1 by
+    construction, see :class:`~sbrl.modules.SoftBarrier`); ``None`` keeps ``barrier``'s own choice.
+    Measured on ``sde2d`` (a trained policy, 1000 steps): the unpinned copy with the adaptive lie
+    weight collapsed to B = 1 everywhere (bound 0, vacuous), the pinned one with a fixed lie weight
+    of 10 gave 1 - max B = 0.9999 and a c-martingale bound of 0.987. ``state_space_share`` is the
+    share of the retraining states drawn from S (the rest are imagined).
     """
     delta = model_mismatch(env, model_env, policy, seed=seed)
     enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
     # a barrier pinned to 1 on Su is pinned on the enlarged Su instead
-    retrained = barrier.pinned_to(enlarged.safety_spec.unsafe_set) if barrier.unsafe_set is not None else copy.deepcopy(barrier)
+    pin = barrier.unsafe_set is not None if pin_unsafe is None else bool(pin_unsafe)
+    retrained = barrier.pinned_to(enlarged.safety_spec.unsafe_set if pin else None)
     loss = BarrierLoss(retrained, enlarged, policy, seed=seed, **(loss_kwargs or {}))
-    sampler = visited_state_sampler(enlarged, policy, batch_size)
+    sampler = visited_state_sampler(enlarged, policy, batch_size, state_space_share=state_space_share)
     fit_barrier(loss, sampler, steps, lr=lr, progress=progress)
     spec = enlarged.safety_spec
     generator = torch.Generator(device=enlarged.device).manual_seed(seed)

@@ -90,7 +90,8 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
         bound = practical_lower_bound(
             run.real_env, run.model_env, run.policy, run.barrier, steps=cfg.bound.steps, episodes=cfg.bound.episodes,
             batch_size=cfg.bound.batch_size, seed=derived_seed(cfg.seed, 11), safe_rate=evaluation.safe_rate,
-            loss_kwargs=run.barrier_loss_kwargs,
+            loss_kwargs=dict(run.barrier_loss_kwargs, **cfg.bound.loss), pin_unsafe=cfg.bound.pin_unsafe,
+            state_space_share=cfg.bound.state_space_share,
         )
         metrics["bound"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()}
         metrics["practical_bound"] = bound.practical

@@ -8,6 +8,7 @@ An algorithm is a builder in :data:`ALGORITHMS` that returns a :class:`TrainingR
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,6 +36,14 @@ from sbrl.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper, derived_se
 def _positive_int(path: str, value) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{path}={value!r} is invalid: expected an integer >= 1; fix it in the config or on the command line ({path}=...).")
+
+
+def _check_kwargs(path: str, mapping, target) -> None:
+    """Every key of ``mapping`` must be a keyword of ``target`` (caught before training, not at its end)."""
+    accepted = [p for p in inspect.signature(target).parameters if p not in ("self", "args", "kwargs")]
+    unknown = sorted(set(mapping) - set(accepted))
+    if unknown:
+        raise ValueError(f"{path} has unknown key(s) {unknown}; {target.__name__} accepts: {', '.join(accepted)}.")
 
 
 def check_train_config(cfg: DictConfig) -> None:
@@ -180,6 +189,13 @@ class SoftBarrierAlgorithm:
             _positive_int(f"env.networks.{key}", cfg.env.networks[key])
         if cfg.algo.expectation.rule not in ("quadrature", "monte_carlo"):
             raise ValueError(f"algo.expectation.rule={cfg.algo.expectation.rule!r} is unknown; choose quadrature or monte_carlo.")
+        barrier_kwargs = {k: v for k, v in cfg.algo.barrier.items() if k != "pin_unsafe"}
+        _check_kwargs("algo.barrier", barrier_kwargs, BarrierLoss)
+        _check_kwargs("bound.loss", cfg.bound.loss, BarrierLoss)
+        _check_kwargs("algo.policy", cfg.algo.policy, SoftBarrierPolicyLoss)
+        _check_kwargs("algo.expectation", cfg.algo.expectation, GaussianExpectation)
+        if not 0 <= cfg.bound.state_space_share <= 1:
+            raise ValueError(f"bound.state_space_share={cfg.bound.state_space_share!r} is invalid: expected a number in [0, 1].")
 
     @staticmethod
     def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> TrainingRun:

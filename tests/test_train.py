@@ -126,6 +126,8 @@ def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
         ("env.loop.model_lr=-1", "model_lr"),
         ("device=gpu7", "device='gpu7' is invalid"),
         ("seed=-1", "seed=-1 is invalid"),
+        ("+bound.loss.lie_wieght=3", r"bound.loss has unknown key\(s\) \['lie_wieght'\]"),
+        ("bound.state_space_share=2", "bound.state_space_share=2"),
     ],
 )
 def test_impossible_config_is_rejected_before_training(tmp_path, override, message):

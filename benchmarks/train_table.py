@@ -1,0 +1,72 @@
+"""Full sbrl-train runs, one at a time, and their per-seed table (the results of the sbrl-train issue).
+
+    python benchmarks/train_table.py                                 # sde2d, seeds 0-4
+    python benchmarks/train_table.py --systems cartpole rocket quadrotor --seeds 0
+    python benchmarks/train_table.py --report-only --out results/train   # print the table of finished runs
+
+Each run is ``python -m sbrl.train env=<system> seed=<k> hydra.run.dir=<out>/<system>/<algo>/seed<k>``
+(plus any ``--override``); runs go one after another, because two at once slow each other down on
+two cores. A directory that already has a ``metrics.json`` is not rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def run(system: str, seed: int, algo: str, out: Path, overrides: list[str]) -> Path:
+    run_dir = out / system / algo / f"seed{seed}"
+    if not (run_dir / "metrics.json").exists():
+        cmd = [sys.executable, "-m", "sbrl.train", f"env={system}", f"algo={algo}", f"seed={seed}", f"hydra.run.dir={run_dir}",
+               "progress=false", *overrides]
+        print("$", " ".join(cmd[1:]), flush=True)
+        start = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        print(f"  done in {time.perf_counter() - start:.0f} s", flush=True)
+    return run_dir / "metrics.json"
+
+
+def table(paths: list[Path]) -> str:
+    header = "| system | algo | seed | s_e | 95% CI | 1 - eta | c-mart. | Delta | J | balanced | wall s | real steps |"
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    for path in paths:
+        m = json.loads(path.read_text())
+        b = m.get("bound", {})
+        fmt_bound = lambda key: f"{100 * b[key]:.1f}%{'' if b['valid'].get(key) else ' (invalid)'}" if b else "-"  # noqa: E731
+        balance = m.get("cartpole_balance")
+        lines.append(
+            f"| {m['system']} | {m['algo']} | {m['seed']} | {100 * m['safe_rate']:.1f}% | "
+            f"[{100 * m['safe_rate_ci'][0]:.1f}, {100 * m['safe_rate_ci'][1]:.1f}] | {fmt_bound('practical')} | "
+            f"{fmt_bound('c_martingale')} | {', '.join(f'{d:.3f}' for d in b.get('delta', []))} | "
+            f"{m['return_mean']:.1f} | {'-' if balance is None else f'{balance['last10_abs_theta_mean']:.3f} rad'} | "
+            f"{m['timing']['train_seconds']:.0f} | {m['real_env_steps']:,} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--systems", nargs="+", default=["sde2d"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--algo", default="soft_barrier")
+    parser.add_argument("--out", type=Path, default=Path("results/train"))
+    parser.add_argument("--override", action="append", default=[], help="a Hydra override for every run")
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if args.report_only:
+        paths = sorted(args.out.rglob("metrics.json"))
+    else:
+        paths = [run(system, seed, args.algo, args.out, args.override) for system in args.systems for seed in args.seeds]
+    print(table(paths))
+
+
+if __name__ == "__main__":
+    main()
