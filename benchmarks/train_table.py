@@ -41,11 +41,12 @@ def table(paths: list[Path]) -> str:
         b = m.get("bound", {})
         fmt_bound = lambda key: f"{100 * b[key]:.1f}%{'' if b['valid'].get(key) else ' (invalid)'}" if b else "-"  # noqa: E731
         balance = m.get("cartpole_balance")
+        theta = "-" if balance is None else f"{balance['last10_abs_theta_mean']:.3f} rad"
         lines.append(
             f"| {m['system']} | {m['algo']} | {m['seed']} | {100 * m['safe_rate']:.1f}% | "
             f"[{100 * m['safe_rate_ci'][0]:.1f}, {100 * m['safe_rate_ci'][1]:.1f}] | {fmt_bound('practical')} | "
             f"{fmt_bound('c_martingale')} | {', '.join(f'{d:.3f}' for d in b.get('delta', []))} | "
-            f"{m['return_mean']:.1f} | {'-' if balance is None else f'{balance['last10_abs_theta_mean']:.3f} rad'} | "
+            f"{m['return_mean']:.1f} | {theta} | "
             f"{m['timing']['train_seconds']:.0f} | {m['real_env_steps']:,} |"
         )
     return "\n".join(lines)

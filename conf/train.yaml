@@ -32,6 +32,9 @@ selection:
 final:
   episodes: 500             # N_eval of the paper's Table 1
 bound:                      # the practical bound: Su dilated by Delta, barrier retrained with policy and model frozen
+  model_steps: 1000         # first, the model fitted this much longer on the run's real data (0: as trained)
+  model_batch_size: 512
+  model_lr: 3.0e-4
   steps: 1000
   episodes: 200             # imagined rollouts the bound's maximum is taken over
   batch_size: 1024

@@ -89,15 +89,22 @@ class SoftBarrierPolicyLossConfig(LossConfig):
     gamma: float = 1.0
     horizon: Any = None
     temperature: float = 50.0
+    eta_penalty: str = "square"
     _partial_: bool = True
     _target_: str = "sbrl.objectives.SoftBarrierPolicyLoss"
 
 
 def register_configs() -> None:
-    """Store sbrl's configs in Hydra's ``ConfigStore`` beside TorchRL's (idempotent)."""
+    """Store sbrl's configs in Hydra's ``ConfigStore`` beside TorchRL's, and the ``sbrl_mul`` resolver (idempotent).
+
+    ``${sbrl_mul:a,b}`` is the product of two config values (the baselines' batch size is the soft
+    barrier's trajectories per iteration times its iterations).
+    """
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
     from torchrl.trainers.algorithms.configs import _register_configs
 
+    OmegaConf.register_new_resolver("sbrl_mul", lambda a, b: a * b, replace=True)
     _register_configs()
     store = ConfigStore.instance()
     store.store(group="env", name="sbrl_safe_control", node=SafeControlEnvConfig)

@@ -54,6 +54,7 @@ class PolicySelection(TrainerHookBase):
         self.score: tuple | None = None
         self.policy_state: dict | None = None
         self.barrier_state: dict | None = None
+        self.history: list[dict] = []  # every evaluation compared: iteration, safe_rate, return_mean
 
     def _score(self, result) -> tuple:
         if result.safe_rate >= self.min_safe_rate:
@@ -64,6 +65,9 @@ class PolicySelection(TrainerHookBase):
         iteration, self.calls = self.calls, self.calls + 1
         evaluated = self.evaluation.last is not None and self.evaluation.last is not self._seen
         self._seen = self.evaluation.last
+        if evaluated:
+            last = self.evaluation.last
+            self.history.append({"iteration": iteration, "safe_rate": float(last.safe_rate), "return_mean": float(last.return_mean)})
         if self.rule == "last":
             take = True
         elif not evaluated:
@@ -95,7 +99,7 @@ class PolicySelection(TrainerHookBase):
         return {
             "calls": self.calls, "iteration": self.iteration,
             "score": list(self.score) if self.score is not None else None,
-            "policy": self.policy_state, "barrier": self.barrier_state,
+            "policy": self.policy_state, "barrier": self.barrier_state, "history": list(self.history),
         }
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -103,3 +107,4 @@ class PolicySelection(TrainerHookBase):
         self.iteration = state_dict["iteration"]
         self.score = tuple(state_dict["score"]) if state_dict["score"] is not None else None
         self.policy_state, self.barrier_state = state_dict["policy"], state_dict["barrier"]
+        self.history = [dict(h) for h in state_dict["history"]]

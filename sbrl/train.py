@@ -33,7 +33,7 @@ from sbrl.barrier_fitting import imagined_states
 from sbrl.checkpointing import load_checkpoint, load_trainer_state
 from sbrl.configs import register_configs
 from sbrl.evaluation import evaluate_policy, practical_lower_bound, rollout_policy
-from sbrl.model_fitting import TrainingDivergedError
+from sbrl.model_fitting import TrainingDivergedError, fit_model
 from sbrl.plotting import plot_barrier_levels, plot_curves, plot_series, plot_trajectories, save_figure
 from sbrl.soft_barrier_stepper import derived_seed
 from sbrl.train_utils import ALGORITHMS, TrainingRun, check_train_config, finite
@@ -80,6 +80,8 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
         "return_mean": evaluation.return_mean, "return_std": evaluation.return_std,
         "evaluation_episodes": evaluation.episodes, "first_unsafe_steps": evaluation.first_unsafe_steps,
         "real_env_steps": int(run.trainer.collected_frames), "iterations": int(run.trainer.collected_frames // run.frames_per_batch),
+        # the training-time evaluations (selection only; fresh seeds above): s_e against real env steps
+        "evaluations": [dict(h, real_env_steps=(h["iteration"] + 1) * run.frames_per_batch) for h in run.selection.history],
     }
     real = rollout_policy(run.real_env, run.policy, cfg.final.episodes, seed=final_seed)
     states = torch.cat((real.get("observation")[:, :1], real.get(("next", "observation"))), 1).cpu()
@@ -87,6 +89,11 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     if cfg.env.real.name == "cartpole":
         metrics["cartpole_balance"] = _cartpole_balance(states)
     if run.barrier is not None:
+        if cfg.bound.model_steps:
+            # the model fitted longer on the same real data (the loop's decayed learning rate leaves
+            # it under-fitted): measured on sde2d seed 2, Delta went from (0.136, 0.103) to (0.042, 0.022)
+            torch.manual_seed(derived_seed(cfg.seed, 12))
+            fit_model(run.model_loss, run.replay.buffer, cfg.bound.model_steps, cfg.bound.model_batch_size, lr=cfg.bound.model_lr)
         bound = practical_lower_bound(
             run.real_env, run.model_env, run.policy, run.barrier, steps=cfg.bound.steps, episodes=cfg.bound.episodes,
             batch_size=cfg.bound.batch_size, seed=derived_seed(cfg.seed, 11), safe_rate=evaluation.safe_rate,

@@ -23,11 +23,16 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.trainers import Trainer, TrainerHookBase, UpdateWeights
 
 from sbrl.checkpointing import CheckpointHook
+from sbrl.cmdp_stepper import CMDPStepper, Constraint, PPOSizes
 from sbrl.envs import SDEModelEnv
 from sbrl.envs.registry import SYSTEMS
 from sbrl.evaluation import SafetyEvaluationHook
 from sbrl.modules import DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier
+from sbrl.modules.gaussian_policy import make_gaussian_actor, make_value_network
+from sbrl.modules.lagrange import LagrangeMultiplier
 from sbrl.objectives import BarrierLoss, SDEModelLoss, SoftBarrierPolicyLoss
+from sbrl.objectives.focops import FOCOPSLoss
+from sbrl.objectives.ppo_lagrangian import PPOLagrangianLoss
 from sbrl.replay import AccumulatingReplay
 from sbrl.selection import SELECTION_RULES, PolicySelection
 from sbrl.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper, derived_seed
@@ -59,27 +64,32 @@ def check_train_config(cfg: DictConfig) -> None:
     name = cfg.env.real.name
     if name not in SYSTEMS:
         raise ValueError(f"env.real.name={name!r} is unknown; choose one of {', '.join(SYSTEMS)} (env=<name>).")
-    if cfg.algo.name not in ALGORITHMS:
-        raise ValueError(f"algo.name={cfg.algo.name!r} is unknown; choose one of {', '.join(ALGORITHMS)} (algo=<name>).")
     if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool) or cfg.seed < 0:
         raise ValueError(f"seed={cfg.seed!r} is invalid: expected an integer >= 0.")
     try:
         torch.device(cfg.device)
     except (RuntimeError, TypeError) as err:
         raise ValueError(f"device={cfg.device!r} is invalid: expected a torch device such as 'cpu' or 'cuda:0' ({err}).") from None
-    for path in ("env.real.batch_size", "env.iterations", "evaluation.every", "evaluation.episodes", "final.episodes",
+    if not isinstance(cfg.bound.model_steps, int) or cfg.bound.model_steps < 0:
+        raise ValueError(f"bound.model_steps={cfg.bound.model_steps!r} is invalid: expected an integer >= 0 (0: no final refit).")
+    for path in ("env.real.batch_size", "evaluation.every", "evaluation.episodes", "final.episodes",
                  "bound.steps", "bound.episodes", "bound.batch_size", "checkpoint.every"):
         _positive_int(path, OmegaConf.select(cfg, path))
-    if cfg.evaluation.every > cfg.env.iterations:
+    algorithm = ALGORITHMS.get(cfg.algo.name)
+    if algorithm is None:
+        raise ValueError(f"algo.name={cfg.algo.name!r} is unknown; choose one of {', '.join(ALGORITHMS)} (algo=<name>).")
+    where, iterations = algorithm.iterations(cfg)
+    _positive_int(where, iterations)
+    if cfg.evaluation.every > iterations:
         raise ValueError(
-            f"evaluation.every={cfg.evaluation.every} is larger than env.iterations={cfg.env.iterations}: the run would "
+            f"evaluation.every={cfg.evaluation.every} is larger than {where}={iterations}: the run would "
             "never be evaluated; lower evaluation.every."
         )
     if cfg.selection.rule not in SELECTION_RULES:
         raise ValueError(f"selection.rule={cfg.selection.rule!r} is unknown; choose one of {SELECTION_RULES}.")
     if not 0 <= cfg.selection.min_safe_rate <= 1:
         raise ValueError(f"selection.min_safe_rate={cfg.selection.min_safe_rate!r} is invalid: expected a number in [0, 1].")
-    ALGORITHMS[cfg.algo.name].check(cfg)
+    algorithm.check(cfg)
 
 
 def make_real_env(cfg: DictConfig, batch_size=None):
@@ -116,10 +126,10 @@ def exploration_policy(policy, action_spec, std_fraction: float):
 
 
 class ProgressDescription(TrainerHookBase):
-    """Show the latest s_e (training-time evaluation) and eta (barrier on S0) in the trainer's tqdm bar."""
+    """Show the latest s_e (training-time evaluation) and eta (barrier on S0; a baseline's multiplier) in the tqdm bar."""
 
-    def __init__(self, evaluation: SafetyEvaluationHook, eta: Callable[[], float | None]):
-        self.evaluation, self.eta = evaluation, eta
+    def __init__(self, evaluation: SafetyEvaluationHook, eta: Callable[[], float | None], label: str = "eta"):
+        self.evaluation, self.eta, self.label = evaluation, eta, label
 
     def __call__(self, batch=None) -> dict:
         out = {"log_pbar": True}
@@ -127,7 +137,7 @@ class ProgressDescription(TrainerHookBase):
             out["s_e"] = self.evaluation.last.safe_rate
         eta = self.eta()
         if eta is not None:
-            out["eta"] = eta
+            out[self.label] = eta
         return out
 
     def register(self, trainer, name: str = "progress_description") -> None:
@@ -149,6 +159,8 @@ class TrainingRun:
     barrier: object = None
     model_env: object = None
     barrier_loss_kwargs: dict = field(default_factory=dict)
+    model_loss: object = None
+    replay: object = None
 
 
 def _collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, total_frames: int, iteration: Callable[[], int]) -> Collector:
@@ -165,15 +177,25 @@ def _collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, total_f
     )
 
 
-def attach_common_hooks(cfg, trainer, collector, real_env, policy, barrier, replay, run_dir: Path, extra, eta) -> tuple:
-    """Replay buffer, weight sync, evaluation, selection, progress and checkpoint hooks, in this order."""
-    replay.register(trainer)
+def stock_trainer(cfg: DictConfig, collector, loss, stepper, total_frames: int, run_dir: Path) -> Trainer:
+    """TorchRL's ``Trainer``: one optimisation step (the stepper's) per collected batch, every value logged."""
+    return Trainer(
+        collector=collector, total_frames=total_frames, frame_skip=1, optim_steps_per_batch=1,
+        loss_module=loss, optimization_stepper=stepper, logger=make_logger(cfg, run_dir),
+        progress_bar=cfg.progress, log_interval=0, save_trainer_file=None,
+    )
+
+
+def attach_common_hooks(cfg, trainer, collector, real_env, policy, barrier, replay, run_dir: Path, extra, eta, eta_label: str = "eta") -> tuple:
+    """Replay buffer (if any), weight sync, evaluation, selection, progress and checkpoint hooks, in this order."""
+    if replay is not None:
+        replay.register(trainer)
     UpdateWeights(collector, 1).register(trainer)
     evaluation = SafetyEvaluationHook(real_env, policy, interval=cfg.evaluation.every, episodes=cfg.evaluation.episodes, seed=derived_seed(cfg.seed, 5))
     evaluation.register(trainer)
     selection = PolicySelection(evaluation, policy, barrier if barrier is not None else torch.nn.Module(), cfg.selection.rule, cfg.selection.min_safe_rate)
     selection.register(trainer)
-    ProgressDescription(evaluation, eta).register(trainer)
+    ProgressDescription(evaluation, eta, eta_label).register(trainer)
     checkpoint = CheckpointHook(run_dir / cfg.checkpoint.file, cfg.checkpoint.every, extra=extra)
     checkpoint.register(trainer)
     return evaluation, selection, checkpoint
@@ -181,6 +203,10 @@ def attach_common_hooks(cfg, trainer, collector, real_env, policy, barrier, repl
 
 class SoftBarrierAlgorithm:
     """Builder of the soft-barrier method's run (``algo=soft_barrier``)."""
+
+    @staticmethod
+    def iterations(cfg: DictConfig) -> tuple[str, int]:
+        return "env.iterations", cfg.env.iterations
 
     @staticmethod
     def check(cfg: DictConfig) -> None:
@@ -218,16 +244,13 @@ class SoftBarrierAlgorithm:
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
         total_frames = frames_per_batch * cfg.env.iterations
         replay = AccumulatingReplay(total_frames, device=device)
-        stepper = SoftBarrierStepper(SDEModelLoss(sde, dt=model_env.dt), barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed)
+        model_loss = SDEModelLoss(sde, dt=model_env.dt)
+        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed)
         collector = _collector(
             cfg, real, exploration_policy(policy, real.action_spec, algo.exploration_std),
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
         )
-        trainer = Trainer(
-            collector=collector, total_frames=total_frames, frame_skip=1, optim_steps_per_batch=1,
-            loss_module=policy_loss, optimization_stepper=stepper, logger=make_logger(cfg, run_dir),
-            progress_bar=cfg.progress, log_interval=0, save_trainer_file=None,
-        )
+        trainer = stock_trainer(cfg, collector, policy_loss, stepper, total_frames, run_dir)
         def eta():
             history = trainer._log_dict.get("barrier/eta_hat")
             return history[-1] if history else None
@@ -236,11 +259,60 @@ class SoftBarrierAlgorithm:
         return TrainingRun(
             trainer=trainer, real_env=real, policy=policy, evaluation=evaluation, selection=selection, checkpoint=checkpoint,
             frames_per_batch=frames_per_batch, total_frames=total_frames, barrier=barrier, model_env=model_env,
-            barrier_loss_kwargs=dict(barrier_kwargs, expectation=expectation),
+            barrier_loss_kwargs=dict(barrier_kwargs, expectation=expectation), model_loss=model_loss, replay=replay,
         )
 
 
-ALGORITHMS: dict = {"soft_barrier": SoftBarrierAlgorithm}
+class CMDPAlgorithm:
+    """Builder of a CMDP baseline's run (``algo=ppo_lag`` or ``algo=focops``), on the same trainer and hooks."""
+
+    @staticmethod
+    def iterations(cfg: DictConfig) -> tuple[str, int]:
+        return "algo.iterations", cfg.algo.iterations
+
+    @staticmethod
+    def check(cfg: DictConfig) -> None:
+        algo = cfg.algo
+        _positive_int("algo.num_envs", algo.num_envs)
+        for key in ("hidden", "depth"):
+            _positive_int(f"algo.networks.{key}", algo.networks[key])
+        Constraint(**algo.constraint)
+        PPOSizes(**algo.ppo)
+        _check_kwargs("algo.multiplier", algo.multiplier, LagrangeMultiplier)
+        _check_kwargs("algo.loss", algo.loss, FOCOPSLoss if algo.name == "focops" else PPOLagrangianLoss)
+
+    @staticmethod
+    def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> TrainingRun:
+        algo = cfg.algo
+        torch.manual_seed(derived_seed(cfg.seed, 7))
+        real = make_real_env(cfg, batch_size=algo.num_envs)
+        device = real.device
+        actor = make_gaussian_actor(real, algo.networks.hidden, algo.networks.depth, algo.networks.init_scale).to(device)
+        critic = make_value_network(real, algo.networks.hidden, algo.networks.depth).to(device)
+        cost_critic = make_value_network(real, algo.networks.hidden, algo.networks.depth, out_key="cost_value").to(device)
+        constraint = Constraint(**algo.constraint)
+        multiplier = LagrangeMultiplier(limit=constraint.limit, **algo.multiplier)
+        loss_cls = FOCOPSLoss if algo.name == "focops" else PPOLagrangianLoss
+        loss = loss_cls(actor, critic, cost_critic, multiplier, **algo.loss)
+        stepper = CMDPStepper(loss, actor, critic, cost_critic, constraint, PPOSizes(**algo.ppo), seed=cfg.seed)
+        frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
+        total_frames = frames_per_batch * algo.iterations
+        collector = _collector(cfg, real, actor, frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration)
+        trainer = stock_trainer(cfg, collector, loss, stepper, total_frames, run_dir)
+
+        def multiplier_value():
+            return multiplier.value
+
+        evaluation, selection, checkpoint = attach_common_hooks(
+            cfg, trainer, collector, real, actor, None, None, run_dir, extra, multiplier_value, eta_label="multiplier"
+        )
+        return TrainingRun(
+            trainer=trainer, real_env=real, policy=actor, evaluation=evaluation, selection=selection, checkpoint=checkpoint,
+            frames_per_batch=frames_per_batch, total_frames=total_frames,
+        )
+
+
+ALGORITHMS: dict = {"soft_barrier": SoftBarrierAlgorithm, "ppo_lag": CMDPAlgorithm, "focops": CMDPAlgorithm}
 
 
 def finite(value: float) -> float | None:

@@ -22,6 +22,7 @@ policy:                     # sbrl.objectives.SoftBarrierPolicyLoss
   lie_margin: 0.0
   gamma: 1.0
   temperature: 50.0
+  eta_penalty: log          # log: -log(1 - B), keeps a gradient where B saturates; square: eta_traj^2
 
 expectation:                # sbrl.modules.GaussianExpectation: E[B(s') | s] of the model's step
   rule: quadrature

@@ -10,7 +10,7 @@ real:
   seed: ${seed}
   overrides: {}             # system constructor overrides, e.g. {noise: 0.1}
 
-iterations: 6               # outer iterations of Algorithm 1
+iterations: 6              # outer iterations of Algorithm 1
 
 networks:
   model_hidden: 128

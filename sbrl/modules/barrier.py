@@ -50,8 +50,12 @@ class BarrierNetwork(nn.Module):
         # a plain attribute, not a submodule: the set belongs to the task, not to the learned weights
         object.__setattr__(self, "unsafe_set", unsafe_set)
 
+    def logit(self, state: torch.Tensor) -> torch.Tensor:
+        """The pre-sigmoid output (the pin on Su is not applied)."""
+        return self.mlp((state - self.center) / self.half_width)
+
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        b = torch.sigmoid(self.mlp((state - self.center) / self.half_width))
+        b = torch.sigmoid(self.logit(state))
         if self.unsafe_set is not None:
             b = torch.where(self.unsafe_set.contains(state).unsqueeze(-1), torch.ones_like(b), b)
         return b
@@ -132,6 +136,11 @@ class SoftBarrier(TensorDictModule):
     @property
     def net(self) -> BarrierNetwork:
         return self.module
+
+    def logit(self, state: torch.Tensor) -> torch.Tensor:
+        """The barrier's logit ``z`` (``B = sigmoid(z)`` off the pinned set), ``(*batch, 1)``."""
+        check_last_dim("barrier input", state, self.state_dim)
+        return self.module.logit(state)
 
     def value(self, state: torch.Tensor) -> torch.Tensor:
         """``B(state)`` of shape ``(*batch, 1)`` from a ``(*batch, state_dim)`` tensor."""

@@ -1,7 +1,9 @@
 """TorchRL loss modules of sbrl."""
 
 from sbrl.objectives.barrier_loss import BarrierLoss
+from sbrl.objectives.focops import FOCOPSLoss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss, smooth_max
+from sbrl.objectives.ppo_lagrangian import PPOLagrangianLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
 
-__all__ = ["BarrierLoss", "SDEModelLoss", "SoftBarrierPolicyLoss", "smooth_max"]
+__all__ = ["BarrierLoss", "FOCOPSLoss", "PPOLagrangianLoss", "SDEModelLoss", "SoftBarrierPolicyLoss", "smooth_max"]

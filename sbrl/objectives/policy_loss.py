@@ -33,6 +33,9 @@ def smooth_max(values: torch.Tensor, temperature: float) -> torch.Tensor:
     return (torch.softmax(temperature * flat, 0) * flat).sum()
 
 
+ETA_PENALTIES = ("square", "log")
+
+
 class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
     """``-J_hat / J_scale + eta_weight * eta_traj^2 + lie_weight * L_lie`` by backpropagation through the model.
 
@@ -45,7 +48,11 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
       start states under the mid action, fixed then and kept in a buffer so checkpoints carry it).
     * ``eta_traj``: a :func:`smooth_max` of B over the imagined states (start states included),
       matching the paper's practical bound ``1 - max B``; the detached ``eta_traj`` entry is the
-      true maximum.
+      true maximum. ``eta_penalty="square"`` (default) penalises ``eta_traj^2``;
+      ``eta_penalty="log"`` penalises the smooth max of ``-log(1 - B)`` (from the barrier's logit),
+      which equals B where B is small but keeps its gradient where B saturates near 1, so a policy
+      whose imagined runs all enter Su is still pushed out (with the square, B = 1 everywhere
+      gives no gradient; measured on ``sde2d``, seed 1: s_e stayed 0% over 6 iterations).
     * ``L_lie``: the barrier loss's supermartingale term at the imagined states (detached), whose
       gradient reaches the policy only through its action, i.e. through the model's next states.
 
@@ -65,6 +72,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         gamma (float in (0, 1]): discount. Default 1.
         horizon (int, optional): imagined steps (default: the model env's horizon).
         temperature (float > 0): of the smooth maximum. Default 50.
+        eta_penalty (str): ``"square"`` or ``"log"`` (see above).
         expectation (GaussianExpectation, optional): default quadrature.
 
     Example:
@@ -107,6 +115,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         gamma: float = 1.0,
         horizon: int | None = None,
         temperature: float = 50.0,
+        eta_penalty: str = "square",
         expectation: GaussianExpectation | None = None,
     ):
         super().__init__()
@@ -124,6 +133,9 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         self.gamma = check_fraction("gamma", gamma)
         self.horizon = model_env.horizon if horizon is None else check_positive_int("horizon", horizon)
         self.temperature = check_positive_float("temperature", temperature)
+        if eta_penalty not in ETA_PENALTIES:
+            raise ValueError(f"eta_penalty={eta_penalty!r} is unknown; choose one of {ETA_PENALTIES}.")
+        self.eta_penalty = eta_penalty
         self.expectation = expectation if expectation is not None else GaussianExpectation()
         self.register_buffer("discount", self.gamma ** torch.arange(self.horizon, dtype=torch.float32))
 
@@ -136,6 +148,11 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         mid = ((env.action_low + env.action_high) / 2).expand(*start.shape[:-1], -1)
         typical = env.safety_spec.reward(start, mid).abs().mean()
         self.return_scale.fill_(float(typical.clamp_min(1e-6)) * self.horizon)
+
+    def _eta_term(self, b: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        if self.eta_penalty == "square":
+            return smooth_max(b, self.temperature) ** 2
+        return smooth_max(torch.nn.functional.softplus(self.barrier.logit(states)), self.temperature)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         start = self.get_states(tensordict, "observation", self.barrier.state_dim)
@@ -155,7 +172,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         return TensorDict(
             {
                 "loss_return": -discounted / self.return_scale,
-                "loss_eta": self.eta_weight * smooth_max(b, self.temperature) ** 2,
+                "loss_eta": self.eta_weight * self._eta_term(b, states),
                 "loss_lie": self.lie_weight * lie,
                 "imagined_return": rewards.detach().sum(-1).mean(),
                 "eta_traj": b.detach().max(),

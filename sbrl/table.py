@@ -1,0 +1,160 @@
+"""``sbrl-table DIR...``: the paper's Table 1 from the ``metrics.json`` files of sbrl-train runs.
+
+    sbrl-table multirun/train/2026-12-15_10-00-00 results/train      # any number of directories
+    sbrl-table results/train --csv table.csv --png sample_efficiency.png
+
+Rows: s_e, 1 - eta (the soft barrier's practical bound) and J; columns: the systems; one line per
+method with mean (std) over seeds, the number of seeds, the real env steps and the training wall
+time per cell. Printed as Markdown and as CSV; the PNG shows s_e against real env steps per method
+(the training-time evaluations: sample efficiency).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+SYSTEM_ORDER = ("sde2d", "cartpole", "rocket", "quadrotor")
+ALGO_ORDER = ("soft_barrier", "ppo_lag", "focops")
+METRICS = (("s_e", "safe_rate", 100.0, "%"), ("1 - eta", "practical_bound", 100.0, "%"), ("J", "return_mean", 1.0, ""))
+
+
+def find_metrics(directories) -> list[dict]:
+    """Every ``metrics.json`` under the given directories (each read once), with its path."""
+    found, seen = [], set()
+    for directory in directories:
+        directory = Path(directory)
+        if not directory.exists():
+            raise FileNotFoundError(f"{str(directory)!r} does not exist; pass run or sweep directories of sbrl-train.")
+        for path in sorted(directory.rglob("metrics.json")):
+            if path.resolve() in seen:
+                continue
+            seen.add(path.resolve())
+            data = json.loads(path.read_text())
+            if {"system", "algo", "safe_rate"} <= set(data):
+                data["_path"] = str(path)
+                found.append(data)
+    if not found:
+        raise FileNotFoundError(f"no sbrl-train metrics.json under {[str(d) for d in directories]}.")
+    return found
+
+
+def _order(values, preferred) -> list:
+    return [v for v in preferred if v in values] + sorted(v for v in values if v not in preferred)
+
+
+def summarize(runs: list[dict]) -> dict:
+    """``{(algo, system): cell}`` with mean/std per metric, seeds, mean real env steps and wall time."""
+    groups = defaultdict(list)
+    for run in runs:
+        groups[(run["algo"], run["system"])].append(run)
+    cells = {}
+    for key, members in groups.items():
+        cell = {"seeds": sorted(m["seed"] for m in members)}
+        for label, field, scale, _ in METRICS:
+            values = [scale * m[field] for m in members if m.get(field) is not None]
+            if values:
+                cell[label] = (statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0)
+        cell["real_env_steps"] = statistics.fmean(m["real_env_steps"] for m in members)
+        cell["train_seconds"] = statistics.fmean(m["timing"]["train_seconds"] for m in members)
+        cells[key] = cell
+    return cells
+
+
+def _fmt(cell: dict, label: str, unit: str) -> str:
+    if label not in cell:
+        return "-"
+    mean, std = cell[label]
+    return f"{mean:.1f}{unit} ({std:.1f})"
+
+
+def markdown(cells: dict) -> str:
+    """The table as Markdown: a line per metric and method, a column per system."""
+    algos = _order({a for a, _ in cells}, ALGO_ORDER)
+    systems = _order({s for _, s in cells}, SYSTEM_ORDER)
+    lines = ["| metric | method | " + " | ".join(systems) + " |", "|---|---|" + "---|" * len(systems)]
+    for label, _, _, unit in METRICS:
+        for algo in algos:
+            row = [_fmt(cells[(algo, s)], label, unit) if (algo, s) in cells else "" for s in systems]
+            if any(r not in ("", "-") for r in row):
+                lines.append(f"| {label} | {algo} | " + " | ".join(row) + " |")
+    for algo in algos:
+        row = []
+        for s in systems:
+            c = cells.get((algo, s))
+            row.append("" if c is None else f"{len(c['seeds'])} seeds, {c['real_env_steps']:,.0f} steps, {c['train_seconds']:.0f} s")
+        lines.append(f"| runs | {algo} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def csv_text(cells: dict) -> str:
+    """One CSV row per (method, system) with every metric's mean and std."""
+    out = io.StringIO()
+    writer = csv.writer(out)
+    header = ["algo", "system", "seeds"]
+    for label, *_ in METRICS:
+        header += [f"{label} mean", f"{label} std"]
+    writer.writerow(header + ["real_env_steps", "train_seconds"])
+    for (algo, system) in sorted(cells, key=lambda k: (_order({k[0]}, ALGO_ORDER), k[1])):
+        c = cells[(algo, system)]
+        row = [algo, system, len(c["seeds"])]
+        for label, *_ in METRICS:
+            row += list(c.get(label, ("", "")))
+        writer.writerow(row + [round(c["real_env_steps"]), round(c["train_seconds"], 1)])
+    return out.getvalue()
+
+
+def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
+    """s_e against real env steps per method (mean over seeds of the training-time evaluations), a panel per system."""
+    from sbrl.plotting import plt, save_figure
+
+    systems = _order({r["system"] for r in runs}, SYSTEM_ORDER)
+    fig, axes = plt.subplots(1, len(systems), figsize=(4 * len(systems), 3.2), squeeze=False)
+    for ax, system in zip(axes[0], systems):
+        for algo in _order({r["algo"] for r in runs if r["system"] == system}, ALGO_ORDER):
+            curves = [r.get("evaluations", []) for r in runs if r["system"] == system and r["algo"] == algo]
+            points = defaultdict(list)
+            for curve in curves:
+                for e in curve:
+                    points[e["real_env_steps"]].append(e["safe_rate"])
+            if points:
+                steps = sorted(points)
+                ax.plot(steps, [100 * statistics.fmean(points[s]) for s in steps], marker=".", label=algo)
+        ax.set_xscale("log")
+        ax.set_xlabel("real env steps")
+        ax.set_ylabel("s_e (%)")
+        ax.set_title(system, fontsize=9)
+        ax.legend(fontsize=7)
+    return save_figure(fig, path)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="sbrl-table", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("directories", nargs="+", type=Path, help="sbrl-train run or sweep directories")
+    parser.add_argument("--csv", type=Path, default=None, help="also write the CSV here")
+    parser.add_argument("--png", type=Path, default=Path("sample_efficiency.png"), help="the sample-efficiency plot")
+    args = parser.parse_args(argv)
+    try:
+        runs = find_metrics(args.directories)
+    except FileNotFoundError as err:
+        print(f"sbrl-table: {err}", file=sys.stderr)
+        return 2
+    cells = summarize(runs)
+    print(markdown(cells))
+    print()
+    text = csv_text(cells)
+    print(text, end="")
+    if args.csv is not None:
+        args.csv.write_text(text)
+    print(f"\n{len(runs)} runs; sample efficiency plot: {plot_sample_efficiency(runs, args.png)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
