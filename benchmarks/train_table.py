@@ -2,6 +2,7 @@
 
     python benchmarks/train_table.py                                 # sde2d, seeds 0-4
     python benchmarks/train_table.py --systems cartpole rocket quadrotor --seeds 0
+    python benchmarks/train_table.py --algos ppo_lag focops --seeds 0 1 2       # the CMDP baselines
     python benchmarks/train_table.py --report-only --out results/train   # print the table of finished runs
 
 Each run is ``python -m sbrl.train env=<system> seed=<k> hydra.run.dir=<out>/<system>/<algo>/seed<k>``
@@ -21,14 +22,18 @@ from pathlib import Path
 import torch
 
 
-def run(system: str, seed: int, algo: str, out: Path, overrides: list[str]) -> Path:
+def run(system: str, seed: int, algo: str, out: Path, overrides: list[str], timeout: float | None = None) -> Path | None:
     run_dir = out / system / algo / f"seed{seed}"
     if not (run_dir / "metrics.json").exists():
         cmd = [sys.executable, "-m", "sbrl.train", f"env={system}", f"algo={algo}", f"seed={seed}", f"hydra.run.dir={run_dir}",
                "progress=false", *overrides]
         print("$", " ".join(cmd[1:]), flush=True)
         start = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        try:
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            print(f"  stopped after {timeout:.0f} s (--timeout); its checkpoint resumes it", flush=True)
+            return None
         print(f"  done in {time.perf_counter() - start:.0f} s", flush=True)
     return run_dir / "metrics.json"
 
@@ -56,16 +61,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--systems", nargs="+", default=["sde2d"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
-    parser.add_argument("--algo", default="soft_barrier")
+    parser.add_argument("--algos", nargs="+", default=["soft_barrier"], help="soft_barrier, ppo_lag, focops")
     parser.add_argument("--out", type=Path, default=Path("results/train"))
     parser.add_argument("--override", action="append", default=[], help="a Hydra override for every run")
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--timeout", type=float, default=None, help="seconds before a run is stopped (resumable)")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     if args.report_only:
         paths = sorted(args.out.rglob("metrics.json"))
     else:
-        paths = [run(system, seed, args.algo, args.out, args.override) for system in args.systems for seed in args.seeds]
+        paths = [run(system, seed, algo, args.out, args.override, args.timeout)
+                 for system in args.systems for algo in args.algos for seed in args.seeds]
+        paths = [p for p in paths if p is not None]
     print(table(paths))
 
 

@@ -88,7 +88,7 @@ def markdown(cells: dict) -> str:
         row = []
         for s in systems:
             c = cells.get((algo, s))
-            row.append("" if c is None else f"{len(c['seeds'])} seeds, {c['real_env_steps']:,.0f} steps, {c['train_seconds']:.0f} s")
+            row.append("" if c is None else f"{len(c['seeds'])} seed{'s' if len(c['seeds']) > 1 else ''}, {c['real_env_steps']:,.0f} steps, {c['train_seconds']:.0f} s")
         lines.append(f"| runs | {algo} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 

@@ -193,9 +193,20 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
     return metrics
 
 
+def sweep_objective(metrics: dict, min_safe_rate: float) -> float:
+    """What ``main`` returns to a Hydra sweeper (e.g. Optuna, maximising): J, minus 1e4 per unit of s_e short of ``min_safe_rate``.
+
+    Example:
+        >>> sweep_objective({"return_mean": -70.0, "safe_rate": 1.0}, 0.999), sweep_objective({"return_mean": -60.0, "safe_rate": 0.5}, 1.0)
+        (-70.0, -5060.0)
+    """
+    return float(metrics["return_mean"]) - 1e4 * max(0.0, min_safe_rate - float(metrics["safe_rate"]))
+
+
 @hydra.main(version_base=None, config_path=str(CONFIG_DIR), config_name="train")
-def main(cfg: DictConfig) -> None:
-    run_training(cfg, Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir))
+def main(cfg: DictConfig) -> float:
+    metrics = run_training(cfg, Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir))
+    return sweep_objective(metrics, cfg.selection.min_safe_rate)
 
 
 if __name__ == "__main__":

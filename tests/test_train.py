@@ -112,6 +112,11 @@ def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
     found = sorted(tmp_path.rglob("metrics.json"))
     assert len(found) == 2 and len({p.parent for p in found}) == 2
     assert sorted(json.loads(p.read_text())["seed"] for p in found) == [0, 1]
+    # sbrl-table reads the sweep directory
+    from sbrl.table import main as table_main
+
+    assert table_main([str(tmp_path), "--png", str(tmp_path / "eff.png")]) == 0
+    assert (tmp_path / "eff.png").is_file()
 
 
 @pytest.mark.parametrize(

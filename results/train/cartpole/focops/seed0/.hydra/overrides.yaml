@@ -1,0 +1,4 @@
+- env=cartpole
+- algo=focops
+- seed=0
+- progress=false

@@ -1,0 +1,4 @@
+- env=sde2d
+- algo=focops
+- seed=0
+- progress=false

@@ -1,0 +1,4 @@
+- env=sde2d
+- algo=focops
+- seed=1
+- progress=false

@@ -1,0 +1,4 @@
+- env=sde2d
+- algo=soft_barrier
+- seed=1
+- progress=false
