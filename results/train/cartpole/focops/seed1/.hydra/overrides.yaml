@@ -1,0 +1,4 @@
+- env=cartpole
+- algo=focops
+- seed=1
+- progress=false

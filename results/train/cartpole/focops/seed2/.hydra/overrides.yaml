@@ -1,0 +1,4 @@
+- env=cartpole
+- algo=focops
+- seed=2
+- progress=false

@@ -1,0 +1,4 @@
+- env=quadrotor
+- algo=focops
+- seed=1
+- progress=false

@@ -1,0 +1,4 @@
+- env=quadrotor
+- algo=ppo_lag
+- seed=1
+- progress=false

@@ -1,0 +1,4 @@
+- env=rocket
+- algo=focops
+- seed=1
+- progress=false
