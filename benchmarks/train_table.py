@@ -34,6 +34,9 @@ def run(system: str, seed: int, algo: str, out: Path, overrides: list[str], time
         except subprocess.TimeoutExpired:
             print(f"  stopped after {timeout:.0f} s (--timeout); its checkpoint resumes it", flush=True)
             return None
+        except subprocess.CalledProcessError as err:
+            print(f"  FAILED with exit code {err.returncode} (its error is above); the table goes on without it", flush=True)
+            return None
         print(f"  done in {time.perf_counter() - start:.0f} s", flush=True)
     return run_dir / "metrics.json"
 

@@ -1,0 +1,4 @@
+- env=quadrotor
+- algo=soft_barrier
+- seed=1
+- progress=false

@@ -1,0 +1,4 @@
+- env=quadrotor
+- algo=soft_barrier
+- seed=2
+- progress=false

@@ -1,0 +1,4 @@
+- env=rocket
+- algo=soft_barrier
+- seed=2
+- progress=false
