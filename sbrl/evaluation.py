@@ -86,7 +86,17 @@ def evaluate_policy(env: SafeControlEnv, policy, episodes: int = 500, seed: int 
         >>> result.safe_rate, round(result.ci_low, 3)
         (1.0, 0.964)
     """
-    td = rollout_policy(env, policy, episodes, seed)
+    return summarize_rollout(rollout_policy(env, policy, episodes, seed))
+
+
+def summarize_rollout(td) -> SafetyEvaluation:
+    """The metrics of :func:`evaluate_policy` from real trajectories of :func:`rollout_policy`, shape ``(episodes, T)``."""
+    if td.ndim != 2 or ("next", "cost") not in td.keys(True):
+        raise ValueError(
+            f"expected a rollout of shape (episodes, T) with ('next', 'cost'), as rollout_policy returns; got shape "
+            f"{tuple(td.shape)} with keys {sorted(map(str, td.keys(True)))[:6]}."
+        )
+    episodes = td.shape[0]
     cost = td.get(("next", "cost")).squeeze(-1)                    # (episodes, T)
     unsafe = cost.amax(-1) > 0
     first = cost.argmax(-1)[unsafe] + 1

@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from sbrl.barrier_fitting import imagined_states
 from sbrl.checkpointing import load_checkpoint, load_trainer_state
 from sbrl.configs import register_configs
-from sbrl.evaluation import evaluate_policy, practical_lower_bound, rollout_policy
+from sbrl.evaluation import practical_lower_bound, rollout_policy, summarize_rollout
 from sbrl.model_fitting import TrainingDivergedError, fit_model
 from sbrl.plotting import plot_barrier_levels, plot_curves, plot_series, plot_trajectories, save_figure
 from sbrl.soft_barrier_stepper import derived_seed
@@ -58,7 +58,6 @@ def build_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainingRun, dict | None]
     if state is not None:
         load_trainer_state(run.trainer, state["trainer"])
         torch.set_rng_state(state["rng"]["torch"])
-    run.clock = clock
     return run, state
 
 
@@ -70,9 +69,11 @@ def _cartpole_balance(states: torch.Tensor) -> dict:
 
 def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     """Measure the selected policy on fresh seeds, write ``metrics.json`` and the plots, return the metrics."""
+    started = time.perf_counter()
     selected = run.selection.restore()
     final_seed = derived_seed(cfg.seed, 10**6)
-    evaluation = evaluate_policy(run.real_env, run.policy, cfg.final.episodes, seed=final_seed)
+    real = rollout_policy(run.real_env, run.policy, cfg.final.episodes, seed=final_seed)
+    evaluation = summarize_rollout(real)
     metrics = {
         "system": cfg.env.real.name, "algo": cfg.algo.name, "seed": cfg.seed,
         "selection": {"rule": cfg.selection.rule, "min_safe_rate": cfg.selection.min_safe_rate, "iteration": selected},
@@ -83,7 +84,6 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
         # the training-time evaluations (selection only; fresh seeds above): s_e against real env steps
         "evaluations": [dict(h, real_env_steps=(h["iteration"] + 1) * run.frames_per_batch) for h in run.selection.history],
     }
-    real = rollout_policy(run.real_env, run.policy, cfg.final.episodes, seed=final_seed)
     states = torch.cat((real.get("observation")[:, :1], real.get(("next", "observation"))), 1).cpu()
     unsafe = real.get(("next", "cost")).squeeze(-1).amax(-1).cpu() > 0
     if cfg.env.real.name == "cartpole":
@@ -102,9 +102,10 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
         )
         metrics["bound"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()}
         metrics["practical_bound"] = bound.practical
-    metrics["timing"] = {"train_seconds": run.clock_total}
     if cfg.plots:
         metrics["plots"] = save_plots(cfg, run, run_dir, states, unsafe)
+    # training (summed over resumed parts), then this measurement (selection, bound, plots)
+    metrics["timing"] = {"train_seconds": run.clock_total, "final_seconds": time.perf_counter() - started}
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
@@ -163,7 +164,7 @@ def format_summary(metrics: dict) -> str:
     rows += [
         ("selected iteration", f"{metrics['selection']['iteration']} (rule: {metrics['selection']['rule']})"),
         ("real env steps", f"{metrics['real_env_steps']:,} over {metrics['iterations']} iterations"),
-        ("training time", f"{metrics['timing']['train_seconds']:.0f} s"),
+        ("time", f"{metrics['timing']['train_seconds']:.0f} s training + {metrics['timing'].get('final_seconds', 0.0):.0f} s final measurement"),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -11,7 +11,7 @@ from torch import nn
 from sbrl._validation import MissingKeyError
 from sbrl.barrier_fitting import fit_barrier, visited_state_sampler
 from sbrl.envs import Ball, Box, NormReward, Point, Product, SafetySpec, SDEModelEnv, UnitSphere, make
-from sbrl.evaluation import c_martingale_bound, evaluate_policy
+from sbrl.evaluation import c_martingale_bound, evaluate_policy, summarize_rollout
 from sbrl.modules import DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier, gauss_hermite, sigma_points
 from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss, smooth_max
 from sbrl.stats import clopper_pearson
@@ -307,3 +307,5 @@ def test_bad_inputs_give_clear_errors():
         evaluate_policy(real, policy, episodes=0)
     with pytest.raises(TypeError, match="env must be a SafeControlEnv"):
         evaluate_policy(model, policy, episodes=10)
+    with pytest.raises(ValueError, match=r"expected a rollout of shape \(episodes, T\)"):
+        summarize_rollout(TensorDict({"observation": torch.zeros(4, 2)}, [4]))

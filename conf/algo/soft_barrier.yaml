@@ -11,13 +11,13 @@ barrier:                    # sbrl.objectives.BarrierLoss (+ the barrier's pinni
   lie_tolerance: 1.0e-4
   adaptive_lie_weight: true
   lie_weight_growth: 1.02
-  lie_weight_max: 1.0e4
+  lie_weight_max: 100.0     # the adaptive lie weight stops here (at 1e4, B fell to ~0 on the part of Su near the runs)
   num_initial: 256
   num_unsafe: 256
   unsafe_loss: log
 
 policy:                     # sbrl.objectives.SoftBarrierPolicyLoss
-  eta_weight: 1.0
+  eta_weight: 0.3           # sde2d, 6 iterations: 1.0 gave J -85.9 / -94.9 (seeds 0 / 2), 0.3 gave -75.6 / -89.1, bounds 1.0
   lie_weight: 1.0
   lie_margin: 0.0
   gamma: 1.0
@@ -26,3 +26,4 @@ policy:                     # sbrl.objectives.SoftBarrierPolicyLoss
 
 expectation:                # sbrl.modules.GaussianExpectation: E[B(s') | s] of the model's step
   rule: quadrature
+  max_points: 16            # Gauss-Hermite points per state: 16 nodes in 1-D, 4 x 4 in 2-D, sigma points beyond

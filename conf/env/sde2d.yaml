@@ -31,7 +31,7 @@ loop:                       # sbrl.soft_barrier_stepper.PhaseSizes
   state_space_share: 0.25
   replay_share: 0.25
   imagined_episodes: 64
-  policy_steps: 20
+  policy_steps: 40          # 20 left J still rising at the last iteration (seed 3: -98.7 against -68.7 with 40)
   policy_batch_size: 64
   policy_lr: 3.0e-3
   policy_grad_clip: 10.0
