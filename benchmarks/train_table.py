@@ -42,7 +42,7 @@ def run(system: str, seed: int, algo: str, out: Path, overrides: list[str], time
 
 
 def table(paths: list[Path]) -> str:
-    header = "| system | algo | seed | s_e | 95% CI | 1 - eta | c-mart. | Delta | J | balanced | wall s | real steps |"
+    header = "| system | algo | seed | s_e | 95% CI | 1 - eta | c-mart. | Delta | J | balanced | train s | + final s | real steps |"
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for path in paths:
         m = json.loads(path.read_text())
@@ -50,12 +50,13 @@ def table(paths: list[Path]) -> str:
         fmt_bound = lambda key: f"{100 * b[key]:.1f}%{'' if b['valid'].get(key) else ' (invalid)'}" if b else "-"  # noqa: E731
         balance = m.get("cartpole_balance")
         theta = "-" if balance is None else f"{balance['last10_abs_theta_mean']:.3f} rad"
+        final = f"{m['timing']['final_seconds']:.0f}" if "final_seconds" in m["timing"] else "-"
         lines.append(
             f"| {m['system']} | {m['algo']} | {m['seed']} | {100 * m['safe_rate']:.1f}% | "
             f"[{100 * m['safe_rate_ci'][0]:.1f}, {100 * m['safe_rate_ci'][1]:.1f}] | {fmt_bound('practical')} | "
             f"{fmt_bound('c_martingale')} | {', '.join(f'{d:.3f}' for d in b.get('delta', []))} | "
             f"{m['return_mean']:.1f} | {theta} | "
-            f"{m['timing']['train_seconds']:.0f} | {m['real_env_steps']:,} |"
+            f"{m['timing']['train_seconds']:.0f} | {final} | {m['real_env_steps']:,} |"
         )
     return "\n".join(lines)
 

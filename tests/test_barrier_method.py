@@ -278,6 +278,14 @@ def test_dilated_spec_and_model_env_share_s0_and_the_sde():
 
 
 # -- bad inputs -----------------------------------------------------------------------------------------
+def test_barrier_outside_the_box_takes_its_value_at_the_nearest_point_of_the_box():
+    barrier = SoftBarrier.from_spec(make("sde2d").safety_spec, hidden=16)   # S = [-3, 3]^2
+    outside = torch.tensor([[10.0, 0.5], [-50.0, -4.0], [1e6, 1e6]])
+    nearest = torch.tensor([[3.0, 0.5], [-3.0, -3.0], [3.0, 3.0]])
+    assert torch.equal(barrier.value(outside), barrier.value(nearest))
+    assert torch.isfinite(barrier.logit(torch.full((1, 2), 1e30))).all()
+
+
 def test_bad_inputs_give_clear_errors():
     real, sde, model, policy, barrier = _pieces()
     loss = BarrierLoss(barrier, model, policy)

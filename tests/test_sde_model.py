@@ -241,6 +241,24 @@ def test_deterministic_mode_has_zero_diffusion_and_finite_loss():
     assert torch.isfinite(SDEModelLoss(sde, dt=0.1)(data)["loss_model_nll"])
 
 
+def test_input_clip_bounds_the_coefficients_far_from_the_data():
+    clipped, free = NeuralSDE(2, 1, hidden=8, depth=1), NeuralSDE(2, 1, hidden=8, depth=1, input_clip=None)
+    free.load_state_dict(clipped.state_dict())
+    states, actions = torch.randn(256, 2), torch.randn(256, 1)
+    following = states + 0.1 * torch.randn(256, 2)
+    for sde in (clipped, free):
+        sde.fit_normalization(states, actions, following, dt=0.1)
+    a = torch.zeros(3, 1)
+    near, far, farther = torch.full((3, 2), 0.5), torch.full((3, 2), 1e3), torch.full((3, 2), 1e5)
+    # inside the clip nothing changes; far outside the coefficients are those at the clip
+    assert torch.allclose(clipped.drift(near, a), free.drift(near, a))
+    assert torch.equal(clipped.drift(far, a), clipped.drift(farther, a))
+    assert torch.equal(clipped.diffusion(far), clipped.diffusion(farther))
+    assert not torch.allclose(free.drift(far, a), free.drift(farther, a))
+    with pytest.raises(ValueError, match="input_clip=-1.0 is invalid"):
+        NeuralSDE(2, 1, input_clip=-1.0)
+
+
 @pytest.mark.parametrize("name", ["sde2d", "cartpole", "rocket", "quadrotor"])
 @pytest.mark.parametrize("batch", [None, 4])
 def test_check_env_specs_on_model_env(name, batch):

@@ -1,6 +1,7 @@
 """sbrl-train: the Hydra app of Algorithm 1 (short smoke configurations; full runs live in benchmarks/)."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -158,6 +159,17 @@ def test_a_diverging_run_stops_clearly_and_keeps_its_last_good_checkpoint(tmp_pa
     with pytest.raises(TrainingDivergedError, match="last good checkpoint is .*checkpoint.pt"):
         run_training(train_config(), tmp_path)
     assert load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["collected_frames"] == 800
+
+
+def test_cartpole_first_iteration_at_full_size_no_longer_diverges(tmp_path):
+    """Seed 1's first policy phase used to explode (imagined |x_dot| 1.6e5, policy loss 373 -> 1.3e6)."""
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train", overrides=[
+            "env=cartpole", "seed=1", "env.iterations=1", "evaluation.episodes=20", "final.episodes=20",
+            "bound.model_steps=0", "bound.steps=5", "bound.episodes=5", "plots=false", "progress=false", "logger=none",
+        ])
+    metrics = run_training(cfg, tmp_path)
+    assert metrics["real_env_steps"] == 64 * 100 and math.isfinite(metrics["return_mean"])
 
 
 def test_sbrl_env_config_composes_with_torchrl_collector_config():

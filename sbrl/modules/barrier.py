@@ -15,7 +15,7 @@ from sbrl.envs.safety_spec import SafetySpec
 
 
 class BarrierNetwork(nn.Module):
-    """``B(s) = sigmoid(MLP((s - center) / half_width))``, shape ``(*batch, 1)``, values in (0, 1).
+    """``B(s) = sigmoid(MLP(clamp((s - center) / half_width, -1, 1)))``, shape ``(*batch, 1)``, values in (0, 1).
 
     The normalising box (``low``, ``high``) is kept in buffers, so checkpoints carry it.
 
@@ -51,8 +51,15 @@ class BarrierNetwork(nn.Module):
         object.__setattr__(self, "unsafe_set", unsafe_set)
 
     def logit(self, state: torch.Tensor) -> torch.Tensor:
-        """The pre-sigmoid output (the pin on Su is not applied)."""
-        return self.mlp((state - self.center) / self.half_width)
+        """The pre-sigmoid output (the pin on Su is not applied), of the state clamped to the box.
+
+        Outside the box (S) B takes its value at the nearest point of the box: a learned barrier is
+        only trained on S, and its linear extrapolation is unbounded. Measured on ``cartpole``
+        (seed 1, iteration 0, where the first policy drives the cart to x = 213): imagined states
+        reached |x_dot| = 152, the unclamped logit 342, and the policy's -log(1 - B) term blew the
+        policy loss from 373 to 1.3e6 within 10 steps.
+        """
+        return self.mlp(((state - self.center) / self.half_width).clamp(-1.0, 1.0))
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         b = torch.sigmoid(self.logit(state))

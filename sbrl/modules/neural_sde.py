@@ -102,6 +102,12 @@ class NeuralSDE(nn.Module):
             ``f0`` and the matrix ``G``), true of all four benchmark systems and of most mechanical
             systems; ``False`` gives a plain MLP of ``(s, a)``. Both add a linear skip path on the
             normalised ``(s, a)``. Default ``True``.
+        input_clip (float, optional): the normalised state is clamped to ``[-input_clip,
+            input_clip]`` (standard deviations of the data the normalisation was fitted on) before
+            it enters the networks, so that the drift and diffusion stay bounded far from the data
+            instead of extrapolating. ``None``: no clamp. Default 6. Measured on ``cartpole`` (seed
+            1, iteration 0): without it the policy's imagined rollouts reached |x_dot| = 1.6e5
+            within 100 steps (the real data reached 65) and the policy loss exploded.
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
@@ -128,8 +134,10 @@ class NeuralSDE(nn.Module):
         deterministic: bool = False,
         activation: type[nn.Module] = nn.SiLU,
         control_affine: bool = True,
+        input_clip: float | None = 6.0,
     ):
         super().__init__()
+        self.input_clip = None if input_clip is None else check_positive_float("input_clip", input_clip)
         self.state_dim = check_positive_int("state_dim", state_dim)
         self.action_dim = check_positive_int("action_dim", action_dim)
         check_positive_int("hidden", hidden)
@@ -192,9 +200,13 @@ class NeuralSDE(nn.Module):
             check_last_dim("action", action, self.action_dim)
             check_finite("action", action)
 
+    def _state_input(self, state: torch.Tensor) -> torch.Tensor:
+        s = self.state_norm(state)
+        return s if self.input_clip is None else s.clamp(-self.input_clip, self.input_clip)
+
     def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``f(s, a)``, shape ``(*batch, state_dim)``."""
-        s, a = self.state_norm(state), self.action_norm(action)
+        s, a = self._state_input(state), self.action_norm(action)
         x = torch.cat((s, a), dim=-1)
         if self.control_affine:
             out = self.drift_net(s)
@@ -209,7 +221,7 @@ class NeuralSDE(nn.Module):
         """``g(s) > 0`` (zeros in deterministic mode), shape ``(*batch, state_dim)``."""
         if self.deterministic:
             return torch.zeros_like(state)
-        raw = self.diffusion_net(self.state_norm(state))
+        raw = self.diffusion_net(self._state_input(state))
         return self.diffusion_floor + self.diffusion_scale * F.softplus(raw)
 
     def transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
