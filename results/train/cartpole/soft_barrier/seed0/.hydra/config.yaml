@@ -43,12 +43,12 @@ algo:
     lie_tolerance: 0.0001
     adaptive_lie_weight: true
     lie_weight_growth: 1.02
-    lie_weight_max: 10000.0
+    lie_weight_max: 100.0
     num_initial: 256
     num_unsafe: 256
     unsafe_loss: log
   policy:
-    eta_weight: 1.0
+    eta_weight: 0.3
     lie_weight: 1.0
     lie_margin: 0.0
     gamma: 1.0
@@ -56,6 +56,7 @@ algo:
     eta_penalty: log
   expectation:
     rule: quadrature
+    max_points: 16
 logger:
   exp_name: ${env.real.name}_${algo.name}_seed${seed}
   log_dir: null

@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: results/train/cartpole/soft_barrier/seed0
+    dir: /tmp/r/fin/cartpole/soft_barrier/seed0
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${env.real.name}_${algo.name}_seed${seed}
@@ -110,7 +110,7 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/train/cartpole/soft_barrier/seed0
+    - hydra.run.dir=/tmp/r/fin/cartpole/soft_barrier/seed0
     - hydra.mode=RUN
     task:
     - env=cartpole
@@ -145,7 +145,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/train/cartpole/soft_barrier/seed0
+    output_dir: /tmp/r/fin/cartpole/soft_barrier/seed0
     choices:
       logger: csv
       algo: soft_barrier

@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: results/train/quadrotor/soft_barrier/seed1
+    dir: /tmp/r/fin/quadrotor/soft_barrier/seed1
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${env.real.name}_${algo.name}_seed${seed}
@@ -110,7 +110,7 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/train/quadrotor/soft_barrier/seed1
+    - hydra.run.dir=/tmp/r/fin/quadrotor/soft_barrier/seed1
     - hydra.mode=RUN
     task:
     - env=quadrotor
@@ -145,7 +145,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/train/quadrotor/soft_barrier/seed1
+    output_dir: /tmp/r/fin/quadrotor/soft_barrier/seed1
     choices:
       logger: csv
       algo: soft_barrier

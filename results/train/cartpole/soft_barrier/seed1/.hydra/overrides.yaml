@@ -1,0 +1,4 @@
+- env=cartpole
+- algo=soft_barrier
+- seed=1
+- progress=false

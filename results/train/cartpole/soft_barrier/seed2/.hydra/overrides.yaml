@@ -1,0 +1,4 @@
+- env=cartpole
+- algo=soft_barrier
+- seed=2
+- progress=false
