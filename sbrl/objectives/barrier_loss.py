@@ -55,8 +55,8 @@ class BarrierLoss(KeyedInputs, LossModule):
             the closed-form 1-D case (tests/test_barrier_method.py) a cap of 100 leaves the bound
             invalid (0.348 against a true 0.368) where 1e4 gives a valid 0.398. Inside Algorithm 1
             on ``sde2d`` (``sbrl-train seed=4``) it went the other way: with 1e4 the lie term
-            outweighed the unsafe term and B fell to 7e-5 on the part of Su next to the policy's
-            runs, so the policy met no penalty there and passed within Delta of Su (J -64.2,
+            outweighed the unsafe term and B fell to 7e-4 on the part of Su next to the policy's
+            runs, so the policy met no penalty there and passed within Delta of Su (J -64.5,
             practical bound 0). Capped at 100, min B on the Su samples stayed above 0.96 in every
             iteration (J -71.5, bound 1.0). ``sbrl-train`` therefore caps it at 100; its final bound
             retrains with a fixed weight (``bound.loss``).
