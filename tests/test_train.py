@@ -104,12 +104,16 @@ def test_a_killed_run_resumes_and_ends_with_the_uninterrupted_metrics(tmp_path):
     assert without_timing(a) == without_timing(b)
 
 
-def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
-    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
-    cmd = [sys.executable, "-m", "sbrl.train", "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
-           f"hydra.sweep.dir={tmp_path}", "seed=0,1", *TINY, "env.iterations=1", "bound.steps=5"]
+def _multirun(tmp_path: Path, *overrides) -> None:
+    cmd = [sys.executable, "-m", "sbrl.train", "-m", f"hydra.sweep.dir={tmp_path}", *overrides, *TINY,
+           "env.iterations=1", "bound.steps=5"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
+
+
+def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    _multirun(tmp_path, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1")
     found = sorted(tmp_path.rglob("metrics.json"))
     assert len(found) == 2 and len({p.parent for p in found}) == 2
     assert sorted(json.loads(p.read_text())["seed"] for p in found) == [0, 1]
@@ -118,6 +122,18 @@ def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
 
     assert table_main([str(tmp_path), "--png", str(tmp_path / "eff.png")]) == 0
     assert (tmp_path / "eff.png").is_file()
+
+
+def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
+    _multirun(tmp_path, "hydra/sweeper=optuna", "hydra.sweeper.n_trials=2", "hydra.sweeper.direction=maximize",
+              "hydra.sweeper.sampler.seed=0", "algo.policy.eta_weight=interval(0.1,1.0)")
+    trials = sorted(tmp_path.rglob("metrics.json"))
+    assert len(trials) == 2
+    weights = [json.loads(p.read_text())["config"]["algo"]["policy"]["eta_weight"] for p in trials]
+    assert all(0.1 <= w <= 1.0 for w in weights) and weights[0] != weights[1]
+    best = OmegaConf.load(tmp_path / "optimization_results.yaml")
+    assert best.best_params["algo.policy.eta_weight"] in weights
 
 
 @pytest.mark.parametrize(
