@@ -164,7 +164,7 @@ def format_summary(metrics: dict) -> str:
     rows += [
         ("selected iteration", f"{metrics['selection']['iteration']} (rule: {metrics['selection']['rule']})"),
         ("real env steps", f"{metrics['real_env_steps']:,} over {metrics['iterations']} iterations"),
-        ("time", f"{metrics['timing']['train_seconds']:.0f} s training + {metrics['timing'].get('final_seconds', 0.0):.0f} s final measurement"),
+        ("time", f"{metrics['timing']['train_seconds']:.0f} s training + {metrics['timing']['final_seconds']:.0f} s final measurement"),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -277,7 +277,6 @@ def test_dilated_spec_and_model_env_share_s0_and_the_sde():
     assert not bool(real.safety_spec.is_unsafe(torch.tensor([[0.05, 1.75]])).any())
 
 
-# -- bad inputs -----------------------------------------------------------------------------------------
 def test_barrier_outside_the_box_takes_its_value_at_the_nearest_point_of_the_box():
     barrier = SoftBarrier.from_spec(make("sde2d").safety_spec, hidden=16)   # S = [-3, 3]^2
     outside = torch.tensor([[10.0, 0.5], [-50.0, -4.0], [1e6, 1e6]])
@@ -286,6 +285,7 @@ def test_barrier_outside_the_box_takes_its_value_at_the_nearest_point_of_the_box
     assert torch.isfinite(barrier.logit(torch.full((1, 2), 1e30))).all()
 
 
+# -- bad inputs -----------------------------------------------------------------------------------------
 def test_bad_inputs_give_clear_errors():
     real, sde, model, policy, barrier = _pieces()
     loss = BarrierLoss(barrier, model, policy)

@@ -178,7 +178,8 @@ def test_a_diverging_run_stops_clearly_and_keeps_its_last_good_checkpoint(tmp_pa
 
 
 def test_cartpole_first_iteration_at_full_size_no_longer_diverges(tmp_path):
-    """Seed 1's first policy phase used to explode (imagined |x_dot| 1.6e5, policy loss 373 -> 1.3e6)."""
+    """Seed 1's first policy phase used to explode: policy loss 373 -> 1.3e6 in 10 steps with neither
+    clamp, imagined |x_dot| 1.6e5 with the barrier's clamp alone (see SoftBarrier, NeuralSDE.input_clip)."""
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("train", overrides=[
             "env=cartpole", "seed=1", "env.iterations=1", "evaluation.episodes=20", "final.episodes=20",
