@@ -14,7 +14,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from sbrl.demo import ConstantPlusLinear
 from sbrl.envs import SDEModelEnv, make
 from sbrl.evaluation import evaluate_policy, practical_lower_bound
-from sbrl.model_fitting import collect_transitions, fit_model
+from sbrl.trainers.model_phase import collect_transitions, fit_model
 from sbrl.modules import NeuralSDE, SoftBarrier
 from sbrl.objectives import SDEModelLoss
 

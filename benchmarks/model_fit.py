@@ -16,7 +16,7 @@ import torch
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from sbrl.envs import make
-from sbrl.model_fitting import collect_transitions, fit_model
+from sbrl.trainers.model_phase import collect_transitions, fit_model
 from sbrl.modules import NeuralSDE
 from sbrl.objectives import SDEModelLoss
 from sbrl.stats import gaussian_nll

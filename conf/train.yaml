@@ -4,8 +4,8 @@
 #   sbrl-train -m seed=0,1,2 env=sde2d,cartpole  # Hydra multirun: one job (and directory) per combination
 #   sbrl-train hydra.run.dir=runs/x              # rerunning in the same directory resumes its checkpoint
 defaults:
-  - env: sde2d              # conf/env/<system>.yaml: the real env, network sizes, loop sizes
-  - algo: soft_barrier      # conf/algo/<method>.yaml: the method's weights and exploration
+  - env: sde2d              # conf/env/<system>.yaml: the real env and the run's real-data budget
+  - algo: soft_barrier      # conf/algo/<method>.yaml: the method's weights, loop and network sizes, final measurement
   - logger: csv             # TorchRL's logger configs: csv (default), tensorboard, wandb; or none
   - optional tuning: ${algo}_${env}   # conf/tuning/<algo>_<env>.yaml: a method's settings for one system
   - _self_
@@ -31,18 +31,6 @@ selection:
 # ---- final measurement, on fresh evaluation seeds after the selection ----
 final:
   episodes: 500             # N_eval of the paper's Table 1
-bound:                      # the practical bound: Su dilated by Delta, barrier retrained with policy and model frozen
-  model_steps: 1000         # first, the model fitted this much longer on the run's real data (0: as trained)
-  model_batch_size: 512
-  model_lr: 3.0e-4
-  steps: 1000
-  episodes: 200             # imagined rollouts the bound's maximum is taken over
-  batch_size: 1024
-  state_space_share: 0.25   # share of the retraining states drawn from S (the rest imagined)
-  pin_unsafe: true          # the retrained copy is 1 on the enlarged Su (lam_u = 1), see practical_lower_bound
-  loss:                     # BarrierLoss settings of the retraining, over algo.barrier's
-    lie_weight: 10.0
-    adaptive_lie_weight: false
 
 # ---- checkpoints ----
 checkpoint:

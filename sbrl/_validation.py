@@ -88,6 +88,25 @@ def check_positive_float(name: str, value) -> float:
     return out
 
 
+def check_weight(name: str, value) -> float:
+    """Return ``value`` as a float, raising ``ValueError`` unless it is finite and ``>= 0``."""
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} is invalid: expected a number >= 0.") from None
+    if not (0 <= out < float("inf")):
+        raise ValueError(f"{name}={value!r} is invalid: expected a finite number >= 0 (a loss weight).")
+    return out
+
+
+def check_fraction(name: str, value, low_open: bool = True) -> float:
+    """Return ``value`` as a float in ``(0, 1]`` (``[0, 1]`` with ``low_open=False``)."""
+    out = check_weight(name, value)
+    if out > 1 or (low_open and out == 0):
+        raise ValueError(f"{name}={value!r} is invalid: expected a number in {'(0' if low_open else '[0'}, 1].")
+    return out
+
+
 def normalize_batch_size(batch_size) -> torch.Size:
     """Turn ``None``, an int or a sequence of ints into a ``torch.Size``; reject negatives and zeros.
 

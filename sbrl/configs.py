@@ -1,4 +1,4 @@
-"""sbrl's pieces as Hydra structured configs in TorchRL's config system.
+"""sbrl's pieces as Hydra structured configs in TorchRL's config system, and the schema of ``sbrl-train``.
 
 TorchRL 0.14 registers dataclass configs for envs, collectors, losses, loggers and trainers in
 Hydra's ``ConfigStore`` (:mod:`torchrl.trainers.algorithms.configs`). :func:`register_configs`
@@ -6,10 +6,15 @@ adds sbrl's to the same groups, built on TorchRL's base classes, so that a user'
 an sbrl env next to TorchRL's collector config:
 
 * group ``env``, name ``sbrl_safe_control``: :class:`SafeControlEnvConfig` (:func:`make_env`);
-* group ``loss``, names ``sbrl_sde_model``, ``sbrl_barrier``, ``sbrl_soft_barrier_policy``:
-  the three losses of the method, as partial configs that take their networks at instantiation.
+* group ``loss``, names ``sbrl_sde_model``, ``sbrl_barrier``, ``sbrl_soft_barrier_policy``: the
+  three losses of the method, as partial configs that take their networks (and ``seed``,
+  ``expectation``) at instantiation;
+* group ``sbrl/schema``, name ``soft_barrier``: :class:`SoftBarrierAlgoConfig`, the schema and
+  defaults of ``sbrl-train``'s ``algo=soft_barrier`` (``conf/algo/soft_barrier.yaml`` holds only
+  what differs from it).
 
-``sbrl-train``'s own ``conf/env/*.yaml`` files build their real env from ``sbrl_safe_control``.
+The loss configs are derived from the losses' own signatures (:func:`signature_config`), so their
+defaults exist once, in the loss; a misspelt key is an error when the config is composed.
 
 Example:
     >>> from hydra.utils import instantiate
@@ -18,10 +23,14 @@ Example:
     >>> cfg = OmegaConf.merge(OmegaConf.structured(SafeControlEnvConfig), {"name": "rocket", "batch_size": 4})
     >>> instantiate(cfg).batch_size
     torch.Size([4])
+    >>> OmegaConf.structured(BarrierLossConfig).lie_weight_max
+    10000.0
 """
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,6 +38,9 @@ from torchrl.trainers.algorithms.configs.envs import EnvConfig
 from torchrl.trainers.algorithms.configs.objectives import LossConfig
 
 from sbrl.envs import make
+from sbrl.modules.expectation import GaussianExpectation
+from sbrl.objectives import BarrierLoss, SDEModelLoss, SoftBarrierPolicyLoss
+from sbrl.trainers.soft_barrier_stepper import PhaseSizes
 
 
 def make_env(name: str, batch_size=None, device: str = "cpu", seed: int | None = None, process_noise: bool = True, overrides: dict | None = None):
@@ -49,49 +61,90 @@ class SafeControlEnvConfig(EnvConfig):
     _target_: str = "sbrl.configs.make_env"
 
 
+def signature_config(target, name: str, exclude: tuple[str, ...] = (), base=LossConfig, partial: bool = True) -> type:
+    """A Hydra dataclass config of ``target``'s keyword arguments with their defaults, less ``exclude``.
+
+    Arguments without a default (the networks) and those in ``exclude`` are left to instantiation;
+    a field is typed by its default (``bool``, ``int``, ``float``, ``str``), ``Any`` otherwise.
+
+    Example:
+        >>> from omegaconf import OmegaConf
+        >>> cfg = OmegaConf.structured(signature_config(GaussianExpectation, "ExpectationConfig", ("generator",), base=object))
+        >>> cfg.rule, cfg.max_points, cfg._target_
+        ('quadrature', 64, 'sbrl.modules.expectation.GaussianExpectation')
+    """
+    fields = []
+    for param in inspect.signature(target).parameters.values():
+        if param.name in exclude or param.default is inspect.Parameter.empty or param.kind is param.VAR_KEYWORD:
+            continue
+        default = param.default
+        kind = type(default) if isinstance(default, (bool, int, float, str)) else Any
+        if kind is int and isinstance(default, bool):
+            kind = bool
+        fields.append((param.name, kind, field(default=default)))
+    fields.append(("_target_", str, field(default=f"{target.__module__}.{target.__qualname__}")))
+    if partial:
+        fields.append(("_partial_", bool, field(default=True)))
+    bases = (base,) if base is not object else ()
+    config = dataclasses.make_dataclass(name, fields, bases=bases)
+    config.__module__ = __name__
+    config.__doc__ = f":class:`{target.__module__}.{target.__qualname__}`'s keyword arguments as a Hydra config."
+    return config
+
+
+SDEModelLossConfig = signature_config(SDEModelLoss, "SDEModelLossConfig")
+BarrierLossConfig = signature_config(BarrierLoss, "BarrierLossConfig", exclude=("expectation", "seed"))
+SoftBarrierPolicyLossConfig = signature_config(SoftBarrierPolicyLoss, "SoftBarrierPolicyLossConfig", exclude=("expectation",))
+GaussianExpectationConfig = signature_config(GaussianExpectation, "GaussianExpectationConfig", exclude=("generator",), base=object, partial=False)
+
+
 @dataclass
-class SDEModelLossConfig(LossConfig):
-    """:class:`~sbrl.objectives.SDEModelLoss`; instantiate with ``sde=...``."""
+class SoftBarrierNetworks:
+    """The soft barrier's network sizes (``algo.networks``) and the barrier's construction."""
 
-    dt: float = 0.1
-    _partial_: bool = True
-    _target_: str = "sbrl.objectives.SDEModelLoss"
-
-
-@dataclass
-class BarrierLossConfig(LossConfig):
-    """:class:`~sbrl.objectives.BarrierLoss`; instantiate with ``barrier=..., model_env=..., policy=...``."""
-
-    initial_weight: float = 1.0
-    unsafe_weight: float = 1.0
-    lie_weight: float = 1.0
-    lie_margin: float = 0.0
-    lie_tolerance: float = 1e-4
-    adaptive_lie_weight: bool = True
-    lie_weight_growth: float = 1.02
-    lie_weight_max: float = 1e4
-    num_initial: int = 256
-    num_unsafe: int = 256
-    unsafe_loss: str = "log"
-    seed: Any = None
-    _partial_: bool = True
-    _target_: str = "sbrl.objectives.BarrierLoss"
+    model_hidden: int = 128
+    model_depth: int = 3
+    barrier_hidden: int = 64
+    barrier_depth: int = 3
+    barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier
+    policy_hidden: int = 64
+    policy_depth: int = 2
 
 
 @dataclass
-class SoftBarrierPolicyLossConfig(LossConfig):
-    """:class:`~sbrl.objectives.SoftBarrierPolicyLoss`; instantiate with ``policy=..., barrier=..., model_env=...``."""
+class BoundConfig:
+    """The final measurement's practical bound (``algo.bound``): Su dilated by Delta, a barrier retrained on it.
 
-    eta_weight: float = 1.0
-    lie_weight: float = 1.0
-    lie_margin: float = 0.0
-    return_scale: Any = None
-    gamma: float = 1.0
-    horizon: Any = None
-    temperature: float = 50.0
-    eta_penalty: str = "square"
-    _partial_: bool = True
-    _target_: str = "sbrl.objectives.SoftBarrierPolicyLoss"
+    ``model_steps`` first fits the model longer on the run's real data (0: as trained); the
+    retraining takes ``steps`` of ``batch_size`` states (a share ``state_space_share`` from S, the
+    rest imagined), pinned to 1 on the enlarged Su with ``pin_unsafe`` (lam_u = 1), with the
+    :class:`~sbrl.objectives.BarrierLoss` settings of ``algo.barrier`` updated by ``loss``; the
+    maximum is taken over ``episodes`` imagined rollouts.
+    """
+
+    model_steps: int = 1000
+    model_batch_size: int = 512
+    model_lr: float = 3.0e-4
+    steps: int = 1000
+    episodes: int = 200
+    batch_size: int = 1024
+    state_space_share: float = 0.25
+    pin_unsafe: bool = True
+    loss: dict = field(default_factory=lambda: {"lie_weight": 10.0, "adaptive_lie_weight": False})
+
+
+@dataclass
+class SoftBarrierAlgoConfig:
+    """The schema and defaults of ``sbrl-train algo=soft_barrier`` (the YAML holds only what differs)."""
+
+    name: str = "soft_barrier"
+    exploration_std: float = 0.1  # the collector's Gaussian action noise, a fraction of the action half-range
+    barrier: BarrierLossConfig = field(default_factory=BarrierLossConfig)
+    policy: SoftBarrierPolicyLossConfig = field(default_factory=SoftBarrierPolicyLossConfig)
+    expectation: GaussianExpectationConfig = field(default_factory=GaussianExpectationConfig)
+    loop: PhaseSizes = field(default_factory=PhaseSizes)
+    networks: SoftBarrierNetworks = field(default_factory=SoftBarrierNetworks)
+    bound: BoundConfig = field(default_factory=BoundConfig)
 
 
 def register_configs() -> None:
@@ -111,3 +164,4 @@ def register_configs() -> None:
     store.store(group="loss", name="sbrl_sde_model", node=SDEModelLossConfig)
     store.store(group="loss", name="sbrl_barrier", node=BarrierLossConfig)
     store.store(group="loss", name="sbrl_soft_barrier_policy", node=SoftBarrierPolicyLossConfig)
+    store.store(group="sbrl/schema", name="soft_barrier", node=SoftBarrierAlgoConfig)

@@ -26,11 +26,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.trainers import TrainerHookBase
 
 from sbrl._validation import check_positive_int
-from sbrl.barrier_fitting import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.envs.safe_control_env import SafeControlEnv
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.common import masked_max
 from sbrl.stats import clopper_pearson
+from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 
 
 @dataclass
@@ -189,11 +189,10 @@ def practical_lower_bound(
     given): a bound above s_e is flagged, not hidden.
 
     With ``pin_unsafe=True`` the retrained copy is pinned to 1 on the enlarged Su (lam_u = 1 by
-    construction, see :class:`~sbrl.modules.SoftBarrier`); ``None`` keeps ``barrier``'s own choice.
-    Measured on ``sde2d`` (a trained policy, 1000 steps): the unpinned copy with the adaptive lie
-    weight collapsed to B = 1 everywhere (bound 0, vacuous), the pinned one with a fixed lie weight
-    of 10 gave 1 - max B = 0.9999 and a c-martingale bound of 0.987. ``state_space_share`` is the
-    share of the retraining states drawn from S (the rest are imagined).
+    construction, see :class:`~sbrl.modules.SoftBarrier`); ``None`` keeps ``barrier``'s own choice
+    (pinned with a fixed lie weight is what ``sbrl-train`` uses: unpinned with the adaptive weight,
+    the copy can collapse to B = 1 everywhere, a vacuous bound). ``state_space_share`` is the share
+    of the retraining states drawn from S (the rest are imagined).
     """
     delta = model_mismatch(env, model_env, policy, seed=seed)
     enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)

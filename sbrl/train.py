@@ -5,16 +5,18 @@
     sbrl-train -m seed=0,1,2 env=sde2d,cartpole  # a Hydra multirun sweep, one directory per job
     sbrl-train hydra.run.dir=runs/a              # rerun in the same directory: resumes from its checkpoint
 
-The configuration is ``conf/train.yaml`` with the groups ``env/`` (system, network sizes, loop
-sizes), ``algo/`` (the method's weights and exploration) and ``logger/`` (TorchRL's CSV logger by
-default). The loop is a stock TorchRL :class:`~torchrl.trainers.Trainer`: one ``Collector`` on the
-batched real env for the whole run, an accumulating replay buffer (``batch_process`` hook), the
-model, barrier and policy phases as its ``OptimizationStepper``
-(:class:`~sbrl.soft_barrier_stepper.SoftBarrierStepper`), the evaluator, the policy selection and
-an atomic checkpoint as ``post_steps_log`` hooks. After training, the selected policy is measured on
-fresh evaluation seeds (s_e with its interval, J, the practical bound 1 - eta with Delta, and the
-c-martingale bound) and the run directory receives ``metrics.json``, the CSV logs, the checkpoint
-and PNG plots.
+The configuration is ``conf/train.yaml`` with the groups ``env/`` (the real env and the run's
+real-data budget), ``algo/`` (the method: its weights, loop and network sizes and final
+measurement, over the schema in :mod:`sbrl.configs`), ``tuning/`` (a method's settings on one
+system) and ``logger/`` (TorchRL's CSV logger by default). Each algorithm of
+:mod:`sbrl.trainers.algorithms` builds a stock TorchRL :class:`~torchrl.trainers.Trainer`: one
+``Collector`` on the batched real env for the whole run, its ``OptimizationStepper`` (the soft
+barrier's model, barrier and policy phases, :class:`~sbrl.trainers.SoftBarrierStepper`, or a
+baseline's on-policy update), the evaluator, the policy selection and an atomic checkpoint as
+``post_steps_log`` hooks. After training, the selected policy is measured on fresh evaluation seeds
+(s_e with its interval, J, the system's task metrics, and the algorithm's own: the soft barrier's
+practical bound 1 - eta with Delta and the c-martingale bound) and the run directory receives
+``metrics.json``, the CSV logs, the checkpoint and PNG plots.
 """
 
 from __future__ import annotations
@@ -25,23 +27,62 @@ from pathlib import Path
 
 import hydra
 import hydra.core.hydra_config
-import matplotlib.pyplot as plt
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sbrl.barrier_fitting import imagined_states
-from sbrl.checkpointing import load_checkpoint, load_trainer_state
 from sbrl.configs import register_configs
-from sbrl.evaluation import practical_lower_bound, rollout_policy, summarize_rollout
-from sbrl.model_fitting import TrainingDivergedError, fit_model
-from sbrl.plotting import plot_barrier_levels, plot_curves, plot_series, plot_trajectories, save_figure
-from sbrl.soft_barrier_stepper import derived_seed
-from sbrl.train_utils import ALGORITHMS, TrainingRun, check_train_config, finite
+from sbrl.envs.registry import SYSTEMS
+from sbrl.evaluation import rollout_policy, summarize_rollout
+from sbrl.trainers.algorithms import ALGORITHMS, TrainingRun
+from sbrl.trainers.algorithms.common import positive_int
+from sbrl.trainers.checkpointing import load_checkpoint
+from sbrl.trainers.common import SeedStream, TrainingDivergedError, derived_seed
+from sbrl.trainers.selection import SELECTION_RULES
+from sbrl.trainers.trainer_state import close_progress_bar, load_trainer_state
 
 CONFIG_DIR = Path(__file__).resolve().parent / "conf"
-CURVES = ("eval/safe_rate", "eval/return_mean", "barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll")
 
 register_configs()
+
+
+def check_train_config(cfg: DictConfig) -> None:
+    """Reject impossible values of a ``sbrl-train`` config before anything is built or trained.
+
+    The general sections are checked here, the algorithm's own section by its builder's ``check``.
+
+    Example:
+        >>> cfg = OmegaConf.create({"env": {"real": {"name": "pendulum"}}})
+        >>> check_train_config(cfg)
+        Traceback (most recent call last):
+        ...
+        ValueError: env.real.name='pendulum' is unknown; choose one of sde2d, cartpole, rocket, quadrotor (env=<name>).
+    """
+    name = cfg.env.real.name
+    if name not in SYSTEMS:
+        raise ValueError(f"env.real.name={name!r} is unknown; choose one of {', '.join(SYSTEMS)} (env=<name>).")
+    if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool) or cfg.seed < 0:
+        raise ValueError(f"seed={cfg.seed!r} is invalid: expected an integer >= 0.")
+    try:
+        torch.device(cfg.device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device={cfg.device!r} is invalid: expected a torch device such as 'cpu' or 'cuda:0' ({err}).") from None
+    for path in ("env.real.batch_size", "evaluation.every", "evaluation.episodes", "final.episodes", "checkpoint.every"):
+        positive_int(path, OmegaConf.select(cfg, path))
+    algorithm = ALGORITHMS.get(cfg.algo.name)
+    if algorithm is None:
+        raise ValueError(f"algo.name={cfg.algo.name!r} is unknown; choose one of {', '.join(ALGORITHMS)} (algo=<name>).")
+    where, iterations = algorithm.iterations(cfg)
+    positive_int(where, iterations)
+    if cfg.evaluation.every > iterations:
+        raise ValueError(
+            f"evaluation.every={cfg.evaluation.every} is larger than {where}={iterations}: the run would "
+            "never be evaluated; lower evaluation.every."
+        )
+    if cfg.selection.rule not in SELECTION_RULES:
+        raise ValueError(f"selection.rule={cfg.selection.rule!r} is unknown; choose one of {SELECTION_RULES}.")
+    if not 0 <= cfg.selection.min_safe_rate <= 1:
+        raise ValueError(f"selection.min_safe_rate={cfg.selection.min_safe_rate!r} is invalid: expected a number in [0, 1].")
+    algorithm.check(cfg)
 
 
 def build_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainingRun, dict | None]:
@@ -61,18 +102,17 @@ def build_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainingRun, dict | None]
     return run, state
 
 
-def _cartpole_balance(states: torch.Tensor) -> dict:
-    theta = states[:, -10:, 1].abs()  # the last 10 steps of every trajectory
-    return {"last10_abs_theta_mean": float(theta.mean()), "last10_abs_theta_max": float(theta.max()),
-            "balanced_share": float((theta.amax(-1) < 0.1).float().mean())}
-
-
 def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
-    """Measure the selected policy on fresh seeds, write ``metrics.json`` and the plots, return the metrics."""
+    """Measure the selected policy on fresh seeds, write ``metrics.json`` and the plots, return the metrics.
+
+    Every run reports s_e with its interval, J, the training-time evaluations and the system's task
+    metrics (:meth:`~sbrl.envs.ControlSystem.task_metrics`); the algorithm adds its own
+    (:meth:`~sbrl.trainers.algorithms.TrainingRun.final_measurement`: the soft barrier's bound) and
+    draws its pictures.
+    """
     started = time.perf_counter()
     selected = run.selection.restore()
-    final_seed = derived_seed(cfg.seed, 10**6)
-    real = rollout_policy(run.real_env, run.policy, cfg.final.episodes, seed=final_seed)
+    real = rollout_policy(run.real_env, run.policy, cfg.final.episodes, seed=derived_seed(cfg.seed, SeedStream.FINAL_EVALUATION))
     evaluation = summarize_rollout(real)
     metrics = {
         "system": cfg.env.real.name, "algo": cfg.algo.name, "seed": cfg.seed,
@@ -86,60 +126,15 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     }
     states = torch.cat((real.get("observation")[:, :1], real.get(("next", "observation"))), 1).cpu()
     unsafe = real.get(("next", "cost")).squeeze(-1).amax(-1).cpu() > 0
-    if cfg.env.real.name == "cartpole":
-        metrics["cartpole_balance"] = _cartpole_balance(states)
-    if run.barrier is not None:
-        if cfg.bound.model_steps:
-            # the model fitted longer on the same real data (the loop's decayed learning rate leaves
-            # it under-fitted): measured on sde2d seed 2, Delta went from (0.136, 0.103) to (0.042, 0.022)
-            torch.manual_seed(derived_seed(cfg.seed, 12))
-            fit_model(run.model_loss, run.replay.buffer, cfg.bound.model_steps, cfg.bound.model_batch_size, lr=cfg.bound.model_lr)
-        bound = practical_lower_bound(
-            run.real_env, run.model_env, run.policy, run.barrier, steps=cfg.bound.steps, episodes=cfg.bound.episodes,
-            batch_size=cfg.bound.batch_size, seed=derived_seed(cfg.seed, 11), safe_rate=evaluation.safe_rate,
-            loss_kwargs=dict(run.barrier_loss_kwargs, **cfg.bound.loss), pin_unsafe=cfg.bound.pin_unsafe,
-            state_space_share=cfg.bound.state_space_share,
-        )
-        metrics["bound"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()}
-        metrics["practical_bound"] = bound.practical
+    metrics.update(run.real_env.system.task_metrics(states))
+    metrics.update(run.final_measurement(cfg, evaluation))
     if cfg.plots:
-        metrics["plots"] = save_plots(cfg, run, run_dir, states, unsafe)
+        metrics["plots"] = [Path(p).name for p in run.plots(cfg, run_dir, states, unsafe)]
     # training (summed over resumed parts), then this measurement (selection, bound, plots)
     metrics["timing"] = {"train_seconds": run.clock_total, "final_seconds": time.perf_counter() - started}
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
-
-
-def save_plots(cfg: DictConfig, run: TrainingRun, run_dir: Path, states: torch.Tensor, unsafe: torch.Tensor) -> list[str]:
-    """``trajectories.png`` (real and imagined, Su drawn), ``barrier.png`` and ``curves.png``."""
-    system = run.real_env.system
-    spec = system.safety_spec
-    names = list(system.state_names[:2])
-    saved = []
-    panels = 2 if run.model_env is not None else 1
-    fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 3.8), squeeze=False)
-    plot_trajectories(axes[0][0], states, unsafe, spec.unsafe_set, names=names,
-                      title=f"real, {cfg.env.real.name}, {cfg.algo.name}: safe {100 * (1 - unsafe.float().mean()):.1f}%")
-    if run.model_env is not None:
-        with torch.no_grad():
-            imagined = imagined_states(run.model_env, run.policy, 100).reshape(100, -1, system.state_dim).cpu()
-        plot_trajectories(axes[0][1], imagined, torch.zeros(100, dtype=torch.bool), spec.unsafe_set, names=names, title="imagined (model)")
-    saved.append(str(save_figure(fig, run_dir / "trajectories.png")))
-    if run.barrier is not None:
-        fig, ax = plt.subplots(figsize=(5, 4))
-        if system.state_dim == 2:
-            plot_barrier_levels(ax, run.barrier, spec, names=names, title="barrier level sets")
-        else:
-            with torch.no_grad():
-                values = run.barrier.value(states.to(run.real_env.device)).squeeze(-1)
-            plot_series(ax, values, unsafe, "B(s)", title="barrier along real trajectories")
-        saved.append(str(save_figure(fig, run_dir / "barrier.png")))
-    history = {k: [float(v) for v in vs] for k, vs in run.trainer._log_dict.items()}
-    curves = plot_curves(history, CURVES, run_dir / "curves.png")
-    if curves is not None:
-        saved.append(str(curves))
-    return [Path(p).name for p in saved]
 
 
 def format_summary(metrics: dict) -> str:
@@ -185,8 +180,7 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
         kept = f"the last good checkpoint is {where}" if where.is_file() else "no checkpoint was written yet"
         raise TrainingDivergedError(f"{err} Training stopped; {kept}.") from err
     finally:
-        if getattr(run.trainer, "_pbar", None) is not None:
-            run.trainer._pbar.close()
+        close_progress_bar(run.trainer)
     run.clock_total = run.checkpoint.extra()["train_seconds"]
     metrics = final_report(cfg, run, run_dir)
     print(format_summary(metrics))

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from sbrl._validation import MissingKeyError
-from sbrl.barrier_fitting import fit_barrier, visited_state_sampler
+from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
 from sbrl.envs import Ball, Box, NormReward, Point, Product, SafetySpec, SDEModelEnv, UnitSphere, make
 from sbrl.evaluation import c_martingale_bound, evaluate_policy, summarize_rollout
 from sbrl.modules import DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier, gauss_hermite, sigma_points
@@ -152,7 +152,7 @@ def test_composition_on_a_system_defined_here():
 
     from sbrl.envs import ControlSystem, SafeControlEnv
     from sbrl.evaluation import practical_lower_bound
-    from sbrl.model_fitting import collect_transitions, fit_model
+    from sbrl.trainers.model_phase import collect_transitions, fit_model
     from sbrl.objectives import SDEModelLoss
 
     class Creep(ControlSystem):

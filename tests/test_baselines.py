@@ -7,7 +7,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from sbrl.checkpointing import load_checkpoint, save_atomic
+from sbrl.trainers.checkpointing import load_checkpoint, save_atomic
 from sbrl.envs import make
 from sbrl.modules import LagrangeMultiplier, make_gaussian_actor, make_value_network
 from sbrl.objectives import FOCOPSLoss, PPOLagrangianLoss

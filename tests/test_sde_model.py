@@ -11,7 +11,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import check_env_specs
 
 from sbrl.envs import Box, ControlSystem, NormReward, SafeControlEnv, SafetySpec, SDEModelEnv, make
-from sbrl.model_fitting import TrainingDivergedError, collect_transitions, fit_model
+from sbrl.trainers import TrainingDivergedError, collect_transitions, fit_model
 from sbrl.modules import NeuralSDE
 from sbrl.objectives import SDEModelLoss
 from sbrl.stats import gaussian_nll

@@ -15,16 +15,16 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from sbrl.checkpointing import load_checkpoint
-from sbrl.model_fitting import TrainingDivergedError
+from sbrl.trainers.checkpointing import load_checkpoint
+from sbrl.trainers import TrainingDivergedError
 from sbrl.train import CONFIG_DIR, run_training
 
 # a run of a few seconds: 2 iterations of 8 trajectories, a handful of steps per phase
 TINY = [
-    "env.iterations=2", "env.real.batch_size=8", "env.loop.model_steps=10", "env.loop.barrier_steps=10",
-    "env.loop.barrier_batch_size=64", "env.loop.policy_steps=2", "env.loop.policy_batch_size=8",
-    "env.loop.imagined_episodes=4", "env.networks.model_hidden=32", "bound.steps=10", "bound.episodes=10",
-    "bound.batch_size=64", "evaluation.episodes=20", "final.episodes=20", "progress=false",
+    "env.iterations=2", "env.real.batch_size=8", "algo.loop.model_steps=10", "algo.loop.barrier_steps=10",
+    "algo.loop.barrier_batch_size=64", "algo.loop.policy_steps=2", "algo.loop.policy_batch_size=8",
+    "algo.loop.imagined_episodes=4", "algo.networks.model_hidden=32", "algo.bound.steps=10", "algo.bound.episodes=10",
+    "algo.bound.batch_size=64", "evaluation.episodes=20", "final.episodes=20", "progress=false",
 ]
 
 
@@ -106,7 +106,7 @@ def test_a_killed_run_resumes_and_ends_with_the_uninterrupted_metrics(tmp_path):
 
 def _multirun(tmp_path: Path, *overrides) -> None:
     cmd = [sys.executable, "-m", "sbrl.train", "-m", f"hydra.sweep.dir={tmp_path}", *overrides, *TINY,
-           "env.iterations=1", "bound.steps=5"]
+           "env.iterations=1", "algo.bound.steps=5"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
 
@@ -144,12 +144,14 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("env.iterations=0", "env.iterations=0 is invalid"),
         ("evaluation.every=5", "evaluation.every=5 is larger than env.iterations=2"),
         ("selection.rule=luckiest", "selection.rule='luckiest' is unknown"),
-        ("env.loop.replay_share=0.9", "state_space_share \\+ replay_share"),
-        ("env.loop.model_lr=-1", "model_lr"),
+        ("algo.loop.replay_share=0.9", "state_space_share \\+ replay_share"),
+        ("algo.loop.model_lr=-1", "model_lr"),
         ("device=gpu7", "device='gpu7' is invalid"),
         ("seed=-1", "seed=-1 is invalid"),
-        ("+bound.loss.lie_wieght=3", r"bound.loss has unknown key\(s\) \['lie_wieght'\]"),
-        ("bound.state_space_share=2", "bound.state_space_share=2"),
+        ("+algo.bound.loss.lie_wieght=3", r"algo.bound.loss has unknown key\(s\) \['lie_wieght'\]"),
+        ("algo.barrier.lie_wieght=3", "lie_wieght"),
+        ("algo.loop.model_lr_decay=2", "model_lr_decay"),
+        ("algo.bound.state_space_share=2", "algo.bound.state_space_share=2"),
     ],
 )
 def test_impossible_config_is_rejected_before_training(tmp_path, override, message):
@@ -161,7 +163,7 @@ def test_impossible_config_is_rejected_before_training(tmp_path, override, messa
 
 
 def test_a_diverging_run_stops_clearly_and_keeps_its_last_good_checkpoint(tmp_path, monkeypatch):
-    import sbrl.soft_barrier_stepper as stepper_module
+    import sbrl.trainers.soft_barrier_stepper as stepper_module
 
     real_fit, calls = stepper_module.fit_model, []
 
@@ -183,10 +185,32 @@ def test_cartpole_first_iteration_at_full_size_no_longer_diverges(tmp_path):
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("train", overrides=[
             "env=cartpole", "seed=1", "env.iterations=1", "evaluation.episodes=20", "final.episodes=20",
-            "bound.model_steps=0", "bound.steps=5", "bound.episodes=5", "plots=false", "progress=false", "logger=none",
+            "algo.bound.model_steps=0", "algo.bound.steps=5", "algo.bound.episodes=5", "plots=false", "progress=false", "logger=none",
         ])
     metrics = run_training(cfg, tmp_path)
     assert metrics["real_env_steps"] == 64 * 100 and math.isfinite(metrics["return_mean"])
+    # the system's task metrics (Cartpole.task_metrics), written by the app for every algorithm
+    assert 0 <= metrics["cartpole_balance"]["balanced_share"] <= 1
+
+
+def test_the_soft_barrier_config_takes_its_defaults_from_the_losses_and_the_yaml_only_what_differs():
+    import inspect
+
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from sbrl.trainers import PhaseSizes
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train")
+    yaml = OmegaConf.load(Path(CONFIG_DIR) / "algo" / "soft_barrier.yaml")
+    for section, target in (("barrier", BarrierLoss), ("policy", SoftBarrierPolicyLoss)):
+        stated = set(yaml[section])
+        for name, param in inspect.signature(target).parameters.items():
+            if name in cfg.algo[section] and name not in stated:
+                assert cfg.algo[section][name] == param.default, (section, name)
+        for name in stated:  # what the YAML states differs from the default (or it would not be there)
+            assert inspect.signature(target).parameters[name].default != yaml[section][name], (section, name)
+    assert dict(cfg.algo.loop) == {k: v for k, v in PhaseSizes().__dict__.items()}, "sde2d runs on PhaseSizes' defaults"
+    assert "loop" not in yaml and "networks" not in yaml
 
 
 def test_sbrl_env_config_composes_with_torchrl_collector_config():

@@ -3,7 +3,7 @@ name: ppo_lag
 num_envs: ${sbrl_mul:${env.real.batch_size},${env.iterations}}  # a batch = all the real trajectories the soft barrier uses
 iterations: 20              # batches: 20x the soft barrier's real env steps on the same system
 
-constraint:                 # sbrl.cmdp_stepper.Constraint
+constraint:                 # sbrl.trainers.cmdp_stepper.Constraint
   signal: unsafe_margin     # the signed cost (safe when < 0); or cost (the 0/1 indicator)
   limit: 0.0                # the paper's PPO-L: expected per-step signed cost <= 0
   cumulative: false
@@ -18,7 +18,7 @@ loss:                       # sbrl.objectives.PPOLagrangianLoss
   entropy_coeff: 0.0
   critic_coeff: 0.5
 
-ppo:                        # sbrl.cmdp_stepper.PPOSizes
+ppo:                        # sbrl.trainers.cmdp_stepper.PPOSizes
   epochs: 10
   minibatch_size: 4096
   lr: 3.0e-4

@@ -79,3 +79,20 @@ class Cartpole(ControlSystem):
         if self.paper_code_dynamics:
             theta_ddot = -theta_ddot
         return torch.stack((x_dot, theta_dot, x_ddot, theta_ddot), dim=-1)
+
+    def task_metrics(self, states: torch.Tensor) -> dict:
+        """``cartpole_balance``: |theta| over the last 10 steps of each trajectory, and the share balanced (below 0.1 rad).
+
+        Example:
+            >>> states = torch.zeros(2, 101, 4)
+            >>> states[1, -10:, 1] = 0.5
+            >>> Cartpole().task_metrics(states)["cartpole_balance"]["balanced_share"]
+            0.5
+        """
+        if states.ndim != 3 or states.shape[-1] != self.state_dim:
+            raise ValueError(f"states has shape {tuple(states.shape)}; expected (episodes, T + 1, {self.state_dim}).")
+        theta = states[:, -10:, 1].abs()
+        return {"cartpole_balance": {
+            "last10_abs_theta_mean": float(theta.mean()), "last10_abs_theta_max": float(theta.max()),
+            "balanced_share": float((theta.amax(-1) < 0.1).float().mean()),
+        }}

@@ -161,6 +161,15 @@ class ControlSystem(nn.Module):
             s = s + self._noise(s, self.dt, generator)
         return self.project(s)
 
+    def task_metrics(self, states: torch.Tensor) -> dict:
+        """What says whether the task was done, from real trajectories ``(episodes, T + 1, state_dim)``.
+
+        Each entry is a named group of plain numbers that ``sbrl-train`` writes to ``metrics.json``
+        beside s_e and J. None by default; a system whose return alone does not say it (is the
+        pole balanced?) overrides this.
+        """
+        return {}
+
     def _noise(self, like: torch.Tensor, duration: float, generator) -> torch.Tensor:
         z = torch.randn(like.shape, generator=generator, device=like.device, dtype=like.dtype)
         return z * (self.noise_std * math.sqrt(duration))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -11,7 +12,9 @@ from torch import nn
 from torchrl.modules import MLP
 
 from sbrl._validation import check_bool, check_last_dim, check_positive_int
-from sbrl.envs.safety_spec import SafetySpec
+
+if TYPE_CHECKING:  # a type hint only: sbrl.envs imports sbrl.modules, not the other way round
+    from sbrl.envs.safety_spec import SafetySpec
 
 
 class BarrierNetwork(nn.Module):
@@ -54,10 +57,8 @@ class BarrierNetwork(nn.Module):
         """The pre-sigmoid output (the pin on Su is not applied), of the state clamped to the box.
 
         Outside the box (S) B takes its value at the nearest point of the box: a learned barrier is
-        only trained on S, and its linear extrapolation is unbounded. Measured on ``cartpole``
-        (seed 1, iteration 0, where the first policy drives the cart to x = 213): imagined states
-        reached |x_dot| = 152, the unclamped logit 342, and the policy's -log(1 - B) term blew the
-        policy loss from 373 to 1.3e6 within 10 steps.
+        only trained on S, and its linear extrapolation is unbounded (far from S it blew up the
+        policy's -log(1 - B) term on cartpole; ``tests/test_train.py`` keeps that run as a regression).
         """
         return self.mlp(((state - self.center) / self.half_width).clamp(-1.0, 1.0))
 

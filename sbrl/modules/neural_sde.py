@@ -105,9 +105,8 @@ class NeuralSDE(nn.Module):
         input_clip (float, optional): the normalised state is clamped to ``[-input_clip,
             input_clip]`` (standard deviations of the data the normalisation was fitted on) before
             it enters the networks, so that the drift and diffusion stay bounded far from the data
-            instead of extrapolating. ``None``: no clamp. Default 6. Measured on ``cartpole`` (seed
-            1, iteration 0): without it the policy's imagined rollouts reached |x_dot| = 1.6e5
-            within 100 steps (the real data reached 65) and the policy loss exploded.
+            instead of extrapolating (without it imagined cartpole rollouts ran away and the policy
+            loss exploded; regression test in ``tests/test_train.py``). ``None``: no clamp. Default 6.
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)

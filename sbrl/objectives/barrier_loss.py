@@ -9,11 +9,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from sbrl._validation import check_positive_float, check_positive_int
+from sbrl._validation import check_positive_float, check_positive_int, check_weight
 from sbrl.envs.safe_control_env import seed_generator
 from sbrl.modules.barrier import SoftBarrier
 from sbrl.modules.expectation import GaussianExpectation
-from sbrl.objectives.common import KeyedInputs, check_weight, masked_max, masked_mean, supermartingale_increase
+from sbrl.objectives.common import KeyedInputs, masked_max, masked_mean, supermartingale_increase
 
 
 UNSAFE_LOSSES = ("linear", "log")
@@ -51,21 +51,16 @@ class BarrierLoss(KeyedInputs, LossModule):
         lie_tolerance (float > 0): the increase counted as a violation. Default 1e-4.
         adaptive_lie_weight (bool): the schedule above. Default ``True``.
         lie_weight_growth (float >= 1), lie_weight_max (float > 0): the schedule. Defaults 1.02, 1e4.
-            The cap trades the certificate against the barrier's use as the policy's penalty. On
-            the closed-form 1-D case (tests/test_barrier_method.py) a cap of 100 leaves the bound
-            invalid (0.348 against a true 0.368) where 1e4 gives a valid 0.398. Inside Algorithm 1
-            on ``sde2d`` (``sbrl-train seed=4``) it went the other way: with 1e4 the lie term
-            outweighed the unsafe term and B fell to 7e-4 on the part of Su next to the policy's
-            runs, so the policy met no penalty there and passed within Delta of Su (J -64.5,
-            practical bound 0). Capped at 100, min B on the Su samples stayed above 0.96 in every
-            iteration (J -71.5, bound 1.0). ``sbrl-train`` therefore caps it at 100; its final bound
-            retrains with a fixed weight (``bound.loss``).
+            The cap trades the certificate against the barrier's use as the policy's penalty: the
+            closed-form 1-D test (``tests/test_barrier_method.py``) needs the high cap for a valid
+            bound, while inside Algorithm 1 a high weight can drive B towards 0 on the part of Su
+            next to the policy's runs, so ``sbrl-train`` caps it at 100 (``algo.barrier``) and its
+            final bound retrains with a fixed weight (``algo.bound.loss``).
         num_initial, num_unsafe (int): S0 / Su samples drawn per call when the input has none.
         unsafe_loss (str): ``"log"`` (default): ``-log B`` on Su; ``"linear"``: the paper's
-            ``1 - B``. Measured on the closed-form 1-D case (tests/test_barrier_method.py): with the
-            linear term and the lie weight raised to 1e4, the sigmoid saturates and B collapses to 0
-            on S0 and Su alike (bound 0.0002 against a true 0.368: invalid); the log term keeps a
-            gradient where B is small and gave 0.398 against 0.368.
+            ``1 - B``. The log term keeps a gradient where B is small; with the linear term and a
+            high lie weight the sigmoid saturates and B collapses to 0 on S0 and Su alike (an
+            invalid bound on the closed-form 1-D test).
         expectation (GaussianExpectation, optional): the rule; default quadrature.
         seed (int, optional): seed of the S0 / Su sampler.
 
@@ -150,8 +145,6 @@ class BarrierLoss(KeyedInputs, LossModule):
         self.generator = torch.Generator(device=model_env.device)
         seed_generator(self.generator, seed)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
 
     def _samples(self, tensordict: TensorDictBase, field: str) -> torch.Tensor:
         spec, d = self.model_env.safety_spec, self.barrier.state_dim

@@ -14,34 +14,20 @@ from sbrl._validation import MissingKeyError, check_finite, check_last_dim
 from sbrl.modules.expectation import GaussianExpectation
 
 
-def check_weight(name: str, value) -> float:
-    """Return ``value`` as a float, raising ``ValueError`` unless it is finite and ``>= 0``."""
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}={value!r} is invalid: expected a number >= 0.") from None
-    if not (0 <= out < float("inf")):
-        raise ValueError(f"{name}={value!r} is invalid: expected a finite number >= 0 (a loss weight).")
-    return out
-
-
-def check_fraction(name: str, value, low_open: bool = True) -> float:
-    """Return ``value`` as a float in ``(0, 1]`` (``[0, 1]`` with ``low_open=False``)."""
-    out = check_weight(name, value)
-    if out > 1 or (low_open and out == 0):
-        raise ValueError(f"{name}={value!r} is invalid: expected a number in {'(0' if low_open else '[0'}, 1].")
-    return out
-
-
 class KeyedInputs:
     """``get_input`` for a ``LossModule`` with ``_AcceptedKeys``: the configured key, or a clear error.
 
     It also keeps ``in_keys`` (every configured input key) in step with :meth:`set_keys`, through
-    the ``_set_in_keys`` hook TorchRL's ``LossModule.set_keys`` calls.
+    the ``_forward_value_estimator_keys`` hook TorchRL's ``LossModule.set_keys`` calls.
     """
 
     def _set_in_keys(self) -> None:
         self.in_keys = [getattr(self.tensor_keys, f.name) for f in dataclasses.fields(self.tensor_keys)]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        # LossModule.set_keys calls this hook after changing tensor_keys; the sbrl losses have no
+        # value estimator of their own, so it only keeps in_keys in step
+        self._set_in_keys()
 
     def get_input(self, tensordict: TensorDictBase, field: str, default=MissingKeyError) -> torch.Tensor:
         """The input ``field`` (a name of ``_AcceptedKeys``) under its configured key.
@@ -130,6 +116,6 @@ def masked_max(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
-    "KeyedInputs", "check_fraction", "check_weight", "frozen", "masked_max", "masked_mean",
+    "KeyedInputs", "frozen", "masked_max", "masked_mean",
     "policy_action", "supermartingale_increase", "total_loss",
 ]

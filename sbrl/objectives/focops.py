@@ -9,9 +9,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from sbrl._validation import check_positive_float
+from sbrl._validation import check_positive_float, check_weight
 from sbrl.modules.lagrange import LagrangeMultiplier, check_multiplier
-from sbrl.objectives.common import KeyedInputs, check_weight
+from sbrl.objectives.common import KeyedInputs
 from sbrl.objectives.ppo_lagrangian import cost_critic_loss, normalized_advantages
 
 
@@ -109,8 +109,6 @@ class FOCOPSLoss(KeyedInputs, LossModule):
         self.kl_bound = check_positive_float("kl_bound", kl_bound)
         self.critic_coeff = check_weight("critic_coeff", critic_coeff)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         keys = self.tensor_keys

@@ -9,12 +9,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from sbrl._validation import check_positive_float, check_positive_int
+from sbrl._validation import check_fraction, check_positive_float, check_positive_int, check_weight
 from sbrl.modules.barrier import SoftBarrier
 from sbrl.modules.expectation import GaussianExpectation
-from sbrl.objectives.common import (
-    KeyedInputs, check_fraction, check_weight, frozen, masked_max, masked_mean, supermartingale_increase,
-)
+from sbrl.objectives.common import KeyedInputs, frozen, masked_max, masked_mean, supermartingale_increase
 
 
 def smooth_max(values: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -52,7 +50,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
       ``eta_penalty="log"`` penalises the smooth max of ``-log(1 - B)`` (from the barrier's logit),
       which equals B where B is small but keeps its gradient where B saturates near 1, so a policy
       whose imagined runs all enter Su is still pushed out (with the square, B = 1 everywhere
-      gives no gradient; measured on ``sde2d``, seed 1: s_e stayed 0% over 6 iterations).
+      gives no gradient).
     * ``L_lie``: the barrier loss's supermartingale term at the imagined states (detached), whose
       gradient reaches the policy only through its action, i.e. through the model's next states.
 
@@ -139,8 +137,6 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         self.expectation = expectation if expectation is not None else GaussianExpectation()
         self.register_buffer("discount", self.gamma ** torch.arange(self.horizon, dtype=torch.float32))
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
 
     @torch.no_grad()
     def _fix_return_scale(self, start: torch.Tensor) -> None:

@@ -9,8 +9,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss, LossModule
 
+from sbrl._validation import check_weight
 from sbrl.modules.lagrange import LagrangeMultiplier, check_multiplier
-from sbrl.objectives.common import KeyedInputs, check_weight
+from sbrl.objectives.common import KeyedInputs
 
 
 def normalized_advantages(reward_advantage: torch.Tensor, cost_advantage: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,8 +106,6 @@ class PPOLagrangianLoss(KeyedInputs, LossModule):
         self.multiplier = check_multiplier(multiplier)
         self.critic_coeff = float(critic_coeff)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         lam = self.multiplier.value

@@ -75,8 +75,6 @@ class SDEModelLoss(KeyedInputs, LossModule):
         self.sde = sde
         self.dt = check_positive_float("dt", dt)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
 
     def _terms(self, tensordict: TensorDictBase):
         state, action, next_state = (self.get_input(tensordict, k) for k in ("observation", "action", "next_observation"))

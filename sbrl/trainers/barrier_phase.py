@@ -1,4 +1,4 @@
-"""Train a soft barrier with :class:`~sbrl.objectives.BarrierLoss` on imagined and state-space samples."""
+"""The barrier phase: train a soft barrier with :class:`~sbrl.objectives.BarrierLoss` on imagined and state-space samples."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from sbrl._validation import check_positive_int
-from sbrl.model_fitting import DivergenceGuard
+from sbrl._validation import check_fraction, check_positive_int
 from sbrl.objectives.barrier_loss import BarrierLoss
-from sbrl.objectives.common import check_fraction, total_loss
+from sbrl.objectives.common import total_loss
+from sbrl.trainers.common import DivergenceGuard, guarded_step
 
 
 @torch.no_grad()
@@ -91,7 +91,7 @@ def fit_barrier(
 ) -> BarrierFitResult:
     """Take ``steps`` Adam steps of ``loss`` on ``sample_states(step)``; only the barrier moves.
 
-    Raises :class:`~sbrl.model_fitting.TrainingDivergedError` before applying a step whose loss is
+    Raises :class:`~sbrl.trainers.common.TrainingDivergedError` before applying a step whose loss is
     non-finite or above ``explode_factor`` times the first one (plus 1e3).
 
     Example:
@@ -114,12 +114,6 @@ def fit_barrier(
     for step in bar:
         states = sample_states(step)
         out = loss(TensorDict({"observation": states}, batch_size=states.shape[:1]))
-        total = total_loss(out)
-        value = float(total.detach())
-        guard.check(value, step)
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        result.loss.append(value)
+        result.loss.append(guarded_step(optimizer, total_loss(out), guard, step))
     result.last = {k: float(out[k]) for k in out.keys() if not k.startswith("loss_")}
     return result

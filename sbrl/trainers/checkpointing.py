@@ -8,6 +8,8 @@ from pathlib import Path
 import torch
 from torchrl.trainers import TrainerHookBase
 
+from sbrl.trainers.trainer_state import trainer_state
+
 
 def save_atomic(state: dict, path: str | os.PathLike) -> Path:
     """``torch.save(state)`` to a temporary file beside ``path``, then rename it over ``path``.
@@ -39,31 +41,6 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {str(path)!r}.")
     return torch.load(path, map_location="cpu", weights_only=True)
-
-
-def trainer_state(trainer) -> dict:
-    """The state of a TorchRL ``Trainer`` a resumed run needs: counters, log history and registered modules."""
-    return {
-        "collected_frames": int(trainer.collected_frames),
-        "optim_count": int(trainer._optim_count),
-        "last_log": dict(trainer._last_log),
-        "log_history": {k: [float(v) for v in vs] for k, vs in trainer._log_dict.items()},
-        "modules": {name: module.state_dict() for name, module in trainer._modules.items()},
-    }
-
-
-def load_trainer_state(trainer, state: dict) -> None:
-    """Restore what :func:`trainer_state` saved into a freshly built trainer with the same modules."""
-    missing = sorted(set(trainer._modules) - set(state["modules"]))
-    if missing:
-        raise KeyError(f"the checkpoint has no state for the trainer modules {missing}; it was written by another configuration.")
-    trainer.collected_frames = state["collected_frames"]
-    trainer._optim_count = state["optim_count"]
-    trainer._last_log = dict(state["last_log"])
-    trainer._log_dict.clear()
-    trainer._log_dict.update({k: list(v) for k, v in state["log_history"].items()})
-    for name, module in trainer._modules.items():
-        module.load_state_dict(state["modules"][name])
 
 
 class CheckpointHook(TrainerHookBase):

@@ -9,18 +9,22 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.trainers import OptimizationStepper
 
-from sbrl._validation import check_positive_float, check_positive_int
-from sbrl.barrier_fitting import fit_barrier, visited_state_sampler
-from sbrl.model_fitting import DivergenceGuard, fit_model
+from sbrl._validation import check_fraction, check_positive_float, check_positive_int
 from sbrl.objectives.barrier_loss import BarrierLoss
-from sbrl.objectives.common import check_fraction, total_loss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
+from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
+from sbrl.trainers.common import SeedStream, derived_seed
+from sbrl.trainers.model_phase import fit_model
+from sbrl.trainers.policy_phase import fit_policy
 
 
 @dataclass
 class PhaseSizes:
-    """How much each phase of an outer iteration does (the loop sizes of ``conf/env/*.yaml``).
+    """How much each phase of an outer iteration does: the schema and defaults of ``algo.loop``.
+
+    The defaults are those of ``sde2d``; ``conf/tuning/soft_barrier_<system>.yaml`` holds what
+    differs on another system.
 
     Args:
         model_steps: gradient steps of the model's likelihood per iteration (K_model).
@@ -49,7 +53,7 @@ class PhaseSizes:
     state_space_share: float = 0.25
     replay_share: float = 0.25
     imagined_episodes: int = 64
-    policy_steps: int = 20
+    policy_steps: int = 40
     policy_batch_size: int = 64
     policy_lr: float = 3e-3
     policy_grad_clip: float = 10.0
@@ -69,19 +73,6 @@ class PhaseSizes:
             )
 
 
-def derived_seed(seed: int, *parts: int) -> int:
-    """A seed for one piece of one iteration, a fixed function of the run's ``seed`` and ``parts``.
-
-    Example:
-        >>> derived_seed(0, 3) == derived_seed(0, 3) != derived_seed(0, 4)
-        True
-    """
-    value = int(seed) & 0xFFFFFFFF
-    for part in parts:
-        value = (value * 1_000_003 + int(part) + 0x9E3779B9) % (2**61 - 1)
-    return value
-
-
 class SoftBarrierStepper(OptimizationStepper):
     """The three learning phases of one outer iteration of Algorithm 1 (method spec, section 4).
 
@@ -90,11 +81,11 @@ class SoftBarrierStepper(OptimizationStepper):
     extended by a ``batch_process`` hook before this runs) triggers one :meth:`step`, which
 
     1. fits the model for ``model_steps`` likelihood steps on the accumulated replay buffer
-       (:func:`~sbrl.model_fitting.fit_model`; only the model moves);
+       (:func:`~sbrl.trainers.model_phase.fit_model`; only the model moves);
     2. trains the barrier for ``barrier_steps`` steps on imagined, replayed and S-sampled states
-       (:func:`~sbrl.barrier_fitting.fit_barrier`; model and policy frozen by the loss);
+       (:func:`~sbrl.trainers.barrier_phase.fit_barrier`; model and policy frozen by the loss);
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
-       (:class:`~sbrl.objectives.SoftBarrierPolicyLoss`; model and barrier frozen),
+       (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen),
 
     and returns the phases' last diagnostics, which the trainer logs. The random streams of
     iteration ``k`` are re-seeded from ``(seed, k)`` first, so a run resumed from a checkpoint draws
@@ -113,7 +104,7 @@ class SoftBarrierStepper(OptimizationStepper):
     Example:
         >>> from torchrl.data import LazyTensorStorage
         >>> from sbrl.envs import SDEModelEnv, make
-        >>> from sbrl.model_fitting import collect_transitions
+        >>> from sbrl.trainers.model_phase import collect_transitions
         >>> from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
         >>> real = make("sde2d", batch_size=8, seed=0)
         >>> model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), batch_size=None, seed=0)
@@ -158,9 +149,10 @@ class SoftBarrierStepper(OptimizationStepper):
         self.iteration = 0
 
     def _reseed(self) -> None:
-        torch.manual_seed(derived_seed(self.seed, self.iteration, 0))
-        self.model_env.rng.manual_seed(derived_seed(self.seed, self.iteration, 1))
-        self.barrier_loss.generator.manual_seed(derived_seed(self.seed, self.iteration, 2))
+        k = self.iteration
+        torch.manual_seed(derived_seed(self.seed, k, SeedStream.ITERATION))
+        self.model_env.rng.manual_seed(derived_seed(self.seed, k, SeedStream.MODEL_NOISE))
+        self.barrier_loss.generator.manual_seed(derived_seed(self.seed, k, SeedStream.BARRIER_SAMPLES))
 
     def step(self, trainer, sub_batch: TensorDictBase | None) -> TensorDict:
         """Run the three phases once; ``sub_batch`` is unused (the phases read the replay buffer)."""
@@ -184,27 +176,12 @@ class SoftBarrierStepper(OptimizationStepper):
         metrics.update({f"barrier/{k}": v for k, v in barrier.last.items()})
         metrics["barrier/loss"] = barrier.loss[-1]
 
-        metrics.update({f"policy/{k}": v for k, v in self._policy_phase().items()})
+        policy_out = fit_policy(
+            self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip, self.explode_factor
+        )
+        metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
         self.iteration += 1
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
-
-    def _policy_phase(self) -> dict:
-        s, loss = self.sizes, self.policy_loss
-        guard = DivergenceGuard("policy loss", "lower policy_lr or the policy loss weights", self.explode_factor)
-        spec = self.model_env.safety_spec
-        for step in range(s.policy_steps):
-            start = spec.sample_initial(s.policy_batch_size, self.model_env.rng)
-            out = loss(TensorDict({loss.tensor_keys.observation: start}, batch_size=[s.policy_batch_size]))
-            total = total_loss(out)
-            value = float(total.detach())
-            guard.check(value, step)
-            self.policy_optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            torch.nn.utils.clip_grad_norm_(loss.policy.parameters(), s.policy_grad_clip)
-            self.policy_optimizer.step()
-        result = {k: float(out[k].detach()) for k in out.keys()}
-        result["loss"] = value
-        return result
 
     def state_dict(self) -> dict:
         return {

@@ -1,4 +1,4 @@
-"""Defects found by using sbrl as a TorchRL or Gymnasium user would (issue 9), each pinned by a test."""
+"""Env inputs as users pass them: noise levels and the noise switch, TorchRL's GymEnv over the registered ids, empty batches, integer and bool actions."""
 
 import gymnasium
 import numpy as np

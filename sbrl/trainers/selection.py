@@ -6,7 +6,7 @@ import copy
 
 from torchrl.trainers import TrainerHookBase
 
-from sbrl.objectives.common import check_fraction
+from sbrl._validation import check_fraction
 
 SELECTION_RULES = ("last", "best")
 

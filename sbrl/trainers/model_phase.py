@@ -1,8 +1,7 @@
-"""Collect real transitions and fit the neural SDE on them from a TorchRL replay buffer."""
+"""The model phase: collect real transitions and fit the neural SDE on them from a TorchRL replay buffer."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -14,6 +13,7 @@ from tqdm.auto import tqdm
 
 from sbrl._validation import check_positive_int
 from sbrl.objectives.sde_model_loss import SDEModelLoss
+from sbrl.trainers.common import DivergenceGuard, guarded_step
 
 
 def collect_transitions(env: EnvBase, frames: int, policy=None) -> TensorDictBase:
@@ -34,37 +34,6 @@ def collect_transitions(env: EnvBase, frames: int, policy=None) -> TensorDictBas
     finally:
         collector.shutdown()
     return data.reshape(-1)
-
-
-class TrainingDivergedError(RuntimeError):
-    """A loss became NaN/inf or exploded; the caller keeps its last good checkpoint."""
-
-
-class DivergenceGuard:
-    """Raise :class:`TrainingDivergedError` when a loss is non-finite or above ``explode_factor`` times its first value (plus 1e3).
-
-    Call :meth:`check` before the optimiser step, so that the bad update is never applied.
-
-    Example:
-        >>> guard = DivergenceGuard("model NLL", "lower the learning rate")
-        >>> guard.check(1.5, step=0)
-        >>> guard.check(float("nan"), step=1)
-        Traceback (most recent call last):
-        ...
-        sbrl.model_fitting.TrainingDivergedError: model NLL diverged at step 1: nan (first value 1.5); lower the learning rate. ...
-    """
-
-    def __init__(self, what: str, hint: str, explode_factor: float = 1e3):
-        self.what, self.hint, self.explode_factor = what, hint, float(explode_factor)
-        self.first: float | None = None
-
-    def check(self, value: float, step: int) -> None:
-        self.first = value if self.first is None else self.first
-        if not math.isfinite(value) or abs(value) > self.explode_factor * abs(self.first) + 1e3:
-            raise TrainingDivergedError(
-                f"{self.what} diverged at step {step}: {value!r} (first value {self.first:.4g}); {self.hint}. "
-                "The parameters were not updated with this batch."
-            )
 
 
 @dataclass
@@ -96,7 +65,7 @@ def fit_model(
     (``None``), only if they were never fitted (``sde.normalization_fitted``): refitting later moves
     the function the trained weights compute.
 
-    Raises :class:`TrainingDivergedError` if the loss becomes non-finite or grows above
+    Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
     would have stored the bad update.
 
@@ -145,11 +114,7 @@ def fit_model(
     for step in bar:
         out = loss(buffer.sample(batch_size))
         value = out["loss_model_nll"]
-        v = float(value.detach())
-        guard.check(v, step)
-        optimizer.zero_grad(set_to_none=True)
-        value.backward()
-        optimizer.step()
+        v = guarded_step(optimizer, value, guard, step)
         if scheduler is not None:
             scheduler.step()
         result.nll.append(v)

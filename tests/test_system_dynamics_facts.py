@@ -1,4 +1,4 @@
-"""The spec's "facts a test can check", computed through the public dynamics."""
+"""The dynamics facts of the systems spec (equilibria, free fall, torques, sets, noise levels), checked through the public dynamics."""
 
 import math
 

@@ -9,11 +9,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives.value import GAE
 from torchrl.trainers import OptimizationStepper
 
-from sbrl._validation import check_positive_float, check_positive_int
-from sbrl.model_fitting import DivergenceGuard
-from sbrl.objectives.common import check_fraction, total_loss
+from sbrl._validation import check_fraction, check_positive_float, check_positive_int
+from sbrl.objectives.common import total_loss
 from sbrl.objectives.focops import FOCOPSLoss
-from sbrl.soft_barrier_stepper import derived_seed
+from sbrl.trainers.common import DivergenceGuard, SeedStream, derived_seed, guarded_step
 
 COST_SIGNALS = ("cost", "unsafe_margin")
 
@@ -93,7 +92,7 @@ class CMDPStepper(OptimizationStepper):
 
     def step(self, trainer, batch: TensorDictBase) -> TensorDict:
         s = self.sizes
-        generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, 9))
+        generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, SeedStream.MINIBATCH_ORDER))
         batch = batch.clone()
         measured = self.constraint.measure(batch)
         batch.set(("next", "constraint_signal"), batch.get(("next", self.constraint.signal)))
@@ -108,6 +107,7 @@ class CMDPStepper(OptimizationStepper):
         flat = batch.reshape(-1)
         n = flat.numel()
         guard = DivergenceGuard("baseline loss", "lower algo.ppo.lr")
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
         kl_key = "kl" if isinstance(self.loss, FOCOPSLoss) else "kl_approx"
         epochs_done, last = 0, None
         for epoch in range(s.epochs):
@@ -116,12 +116,7 @@ class CMDPStepper(OptimizationStepper):
             for start in range(0, n, s.minibatch_size):
                 mini = flat[order[start:start + s.minibatch_size].to(flat.device)]
                 out = self.loss(mini)
-                total = total_loss(out)
-                guard.check(float(total.detach()), epoch)
-                self.optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                torch.nn.utils.clip_grad_norm_([p for g in self.optimizer.param_groups for p in g["params"]], s.max_grad_norm)
-                self.optimizer.step()
+                guarded_step(self.optimizer, total_loss(out), guard, epoch, clip=(params, s.max_grad_norm))
                 kls.append(float(out.get(kl_key)) if kl_key in out.keys() else 0.0)
                 last = out
             epochs_done = epoch + 1

@@ -1,0 +1,71 @@
+"""``algo=ppo_lag`` and ``algo=focops``: the CMDP baselines on the same stock TorchRL trainer and hooks."""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+
+from sbrl.modules.gaussian_policy import make_gaussian_actor, make_value_network
+from sbrl.modules.lagrange import LagrangeMultiplier
+from sbrl.objectives.focops import FOCOPSLoss
+from sbrl.objectives.ppo_lagrangian import PPOLagrangianLoss
+from sbrl.trainers.algorithms.common import TrainingRun, attach_common_hooks, make_collector, make_real_env, positive_int, stock_trainer
+from sbrl.trainers.cmdp_stepper import CMDPStepper, Constraint, PPOSizes
+from sbrl.trainers.common import SeedStream, derived_seed
+
+LOSSES = {"ppo_lag": PPOLagrangianLoss, "focops": FOCOPSLoss}
+
+
+def check_kwargs(path: str, mapping, target) -> None:
+    """Every key of ``mapping`` must be a keyword of ``target`` (caught before training, not at its end)."""
+    accepted = [p for p in inspect.signature(target).parameters if p not in ("self", "args", "kwargs")]
+    unknown = sorted(set(mapping) - set(accepted))
+    if unknown:
+        raise ValueError(f"{path} has unknown key(s) {unknown}; {target.__name__} accepts: {', '.join(accepted)}.")
+
+
+class CMDPAlgorithm:
+    """Builder of a CMDP baseline's run (``algo=ppo_lag`` or ``algo=focops``), on the same trainer and hooks."""
+
+    @staticmethod
+    def iterations(cfg: DictConfig) -> tuple[str, int]:
+        return "algo.iterations", cfg.algo.iterations
+
+    @staticmethod
+    def check(cfg: DictConfig) -> None:
+        algo = cfg.algo
+        positive_int("algo.num_envs", algo.num_envs)
+        for key in ("hidden", "depth"):
+            positive_int(f"algo.networks.{key}", algo.networks[key])
+        Constraint(**algo.constraint)
+        PPOSizes(**algo.ppo)
+        check_kwargs("algo.multiplier", algo.multiplier, LagrangeMultiplier)
+        check_kwargs("algo.loss", algo.loss, LOSSES[algo.name])
+
+    @staticmethod
+    def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> TrainingRun:
+        algo = cfg.algo
+        torch.manual_seed(derived_seed(cfg.seed, SeedStream.NETWORKS))
+        real = make_real_env(cfg, batch_size=algo.num_envs)
+        device = real.device
+        actor = make_gaussian_actor(real, algo.networks.hidden, algo.networks.depth, algo.networks.init_scale).to(device)
+        critic = make_value_network(real, algo.networks.hidden, algo.networks.depth).to(device)
+        cost_critic = make_value_network(real, algo.networks.hidden, algo.networks.depth, out_key="cost_value").to(device)
+        constraint = Constraint(**algo.constraint)
+        multiplier = LagrangeMultiplier(limit=constraint.limit, **algo.multiplier)
+        loss = LOSSES[algo.name](actor, critic, cost_critic, multiplier, **algo.loss)
+        stepper = CMDPStepper(loss, actor, critic, cost_critic, constraint, PPOSizes(**algo.ppo), seed=cfg.seed)
+        frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
+        total_frames = frames_per_batch * algo.iterations
+        collector = make_collector(cfg, real, actor, frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration)
+        trainer = stock_trainer(cfg, collector, loss, stepper, total_frames, run_dir)
+        evaluation, selection, checkpoint = attach_common_hooks(
+            cfg, trainer, collector, real, actor, None, None, run_dir, extra, lambda: multiplier.value, eta_label="multiplier"
+        )
+        return TrainingRun(
+            trainer=trainer, real_env=real, policy=actor, evaluation=evaluation, selection=selection, checkpoint=checkpoint,
+            frames_per_batch=frames_per_batch, total_frames=total_frames,
+        )

@@ -1,0 +1,147 @@
+"""``algo=soft_barrier``: Algorithm 1 of the soft-barrier method as a stock TorchRL trainer, and its final measurement."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from sbrl.configs import BarrierLossConfig
+from sbrl.envs import SDEModelEnv
+from sbrl.evaluation import SafetyEvaluation, practical_lower_bound
+from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
+from sbrl.objectives import SDEModelLoss
+from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
+from sbrl.trainers.algorithms.common import (
+    TrainingRun, attach_common_hooks, exploration_policy, finite, make_collector, make_real_env, positive_int, stock_trainer,
+)
+from sbrl.trainers.barrier_phase import imagined_states
+from sbrl.trainers.common import SeedStream, derived_seed
+from sbrl.trainers.model_phase import fit_model
+from sbrl.trainers.replay import AccumulatingReplay
+from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
+from sbrl.trainers.trainer_state import last_logged
+
+
+def loss_kwargs(node: DictConfig) -> dict:
+    """A loss config node's keyword arguments (its ``_target_`` and ``_partial_`` left out)."""
+    return {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if not k.startswith("_")}
+
+
+@dataclass
+class SoftBarrierRun(TrainingRun):
+    """The soft barrier's run: its networks and model for the final bound and the pictures."""
+
+    barrier: SoftBarrier = None
+    model_env: SDEModelEnv = None
+    model_loss: SDEModelLoss = None
+    replay: AccumulatingReplay = None
+    barrier_loss_kwargs: dict = None
+
+    curves = ("eval/safe_rate", "eval/return_mean", "barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll")
+
+    def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
+        """The practical bound of the selected policy (``algo.bound``), after a longer model fit on the run's real data."""
+        bound_cfg = cfg.algo.bound
+        if bound_cfg.model_steps:
+            # the loop's decayed learning rate leaves the model under-fitted where the last policies went
+            torch.manual_seed(derived_seed(cfg.seed, SeedStream.FINAL_REFIT))
+            fit_model(self.model_loss, self.replay.buffer, bound_cfg.model_steps, bound_cfg.model_batch_size, lr=bound_cfg.model_lr)
+        bound = practical_lower_bound(
+            self.real_env, self.model_env, self.policy, self.barrier, steps=bound_cfg.steps, episodes=bound_cfg.episodes,
+            batch_size=bound_cfg.batch_size, seed=derived_seed(cfg.seed, SeedStream.BOUND), safe_rate=evaluation.safe_rate,
+            loss_kwargs=dict(self.barrier_loss_kwargs, **bound_cfg.loss), pin_unsafe=bound_cfg.pin_unsafe,
+            state_space_share=bound_cfg.state_space_share,
+        )
+        return {"bound": {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()}, "practical_bound": bound.practical}
+
+    @torch.no_grad()
+    def imagined_states(self) -> torch.Tensor:
+        d = self.real_env.system.state_dim
+        return imagined_states(self.model_env, self.policy, 100).reshape(100, -1, d).cpu()
+
+    def plots(self, cfg: DictConfig, run_dir: Path, states: torch.Tensor, unsafe: torch.Tensor) -> list[Path]:
+        """``trajectories.png``, ``barrier.png`` (level sets on a 2-D system, B along the real runs otherwise) and ``curves.png``."""
+        saved = [self.trajectories_plot(cfg, run_dir, states, unsafe)]
+        system = self.real_env.system
+        fig, ax = plt.subplots(figsize=(5, 4))
+        if system.state_dim == 2:
+            plot_barrier_levels(ax, self.barrier, system.safety_spec, names=list(system.state_names[:2]), title="barrier level sets")
+        else:
+            with torch.no_grad():
+                values = self.barrier.value(states.to(self.real_env.device)).squeeze(-1)
+            plot_series(ax, values, unsafe, "B(s)", title="barrier along real trajectories")
+        saved.append(save_figure(fig, run_dir / "barrier.png"))
+        curves = self.curves_plot(run_dir)
+        return saved + ([curves] if curves is not None else [])
+
+
+class SoftBarrierAlgorithm:
+    """Builder of the soft-barrier method's run (``algo=soft_barrier``; schema :class:`sbrl.configs.SoftBarrierAlgoConfig`)."""
+
+    @staticmethod
+    def iterations(cfg: DictConfig) -> tuple[str, int]:
+        return "env.iterations", cfg.env.iterations
+
+    @staticmethod
+    def check(cfg: DictConfig) -> None:
+        algo = cfg.algo
+        PhaseSizes(**algo.loop)
+        for key, value in algo.networks.items():
+            if key != "barrier_pin_unsafe":
+                positive_int(f"algo.networks.{key}", value)
+        if algo.expectation.rule not in ("quadrature", "monte_carlo"):
+            raise ValueError(f"algo.expectation.rule={algo.expectation.rule!r} is unknown; choose quadrature or monte_carlo.")
+        unknown = sorted(set(algo.bound.loss) - set(OmegaConf.structured(BarrierLossConfig)))
+        if unknown:
+            raise ValueError(
+                f"algo.bound.loss has unknown key(s) {unknown}; it updates algo.barrier, whose keys are: "
+                f"{', '.join(k for k in OmegaConf.structured(BarrierLossConfig) if not k.startswith('_'))}."
+            )
+        for path in ("algo.bound.steps", "algo.bound.episodes", "algo.bound.batch_size"):
+            positive_int(path, OmegaConf.select(cfg, path))
+        if not isinstance(algo.bound.model_steps, int) or algo.bound.model_steps < 0:
+            raise ValueError(f"algo.bound.model_steps={algo.bound.model_steps!r} is invalid: expected an integer >= 0 (0: no final refit).")
+        if not 0 <= algo.bound.state_space_share <= 1:
+            raise ValueError(f"algo.bound.state_space_share={algo.bound.state_space_share!r} is invalid: expected a number in [0, 1].")
+
+    @staticmethod
+    def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> SoftBarrierRun:
+        net, algo = cfg.algo.networks, cfg.algo
+        torch.manual_seed(derived_seed(cfg.seed, SeedStream.NETWORKS))  # the networks' initial weights
+        real = make_real_env(cfg)
+        device = real.device
+        system = real.system
+        sde = NeuralSDE(system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth).to(device)
+        model_env = SDEModelEnv.from_env(real, sde, batch_size=None, device=device, seed=derived_seed(cfg.seed, SeedStream.MODEL_ENV))
+        policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth).to(device)
+        barrier = SoftBarrier.from_spec(
+            real.safety_spec, pin_unsafe=net.barrier_pin_unsafe, hidden=net.barrier_hidden, depth=net.barrier_depth
+        ).to(device)
+        expectation = instantiate(algo.expectation)
+        barrier_loss = instantiate(algo.barrier)(barrier, model_env, policy, expectation=expectation, seed=derived_seed(cfg.seed, SeedStream.BARRIER_LOSS))
+        policy_loss = instantiate(algo.policy)(policy, barrier, model_env, expectation=expectation)
+        sizes = PhaseSizes(**algo.loop)
+        frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
+        total_frames = frames_per_batch * cfg.env.iterations
+        replay = AccumulatingReplay(total_frames, device=device)
+        model_loss = SDEModelLoss(sde, dt=model_env.dt)
+        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed)
+        collector = make_collector(
+            cfg, real, exploration_policy(policy, real.action_spec, algo.exploration_std),
+            frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
+        )
+        trainer = stock_trainer(cfg, collector, policy_loss, stepper, total_frames, run_dir)
+        evaluation, selection, checkpoint = attach_common_hooks(
+            cfg, trainer, collector, real, policy, barrier, replay, run_dir, extra, lambda: last_logged(trainer, "barrier/eta_hat")
+        )
+        return SoftBarrierRun(
+            trainer=trainer, real_env=real, policy=policy, evaluation=evaluation, selection=selection, checkpoint=checkpoint,
+            frames_per_batch=frames_per_batch, total_frames=total_frames, barrier=barrier, model_env=model_env,
+            model_loss=model_loss, replay=replay, barrier_loss_kwargs=dict(loss_kwargs(algo.barrier), expectation=expectation),
+        )
+
