@@ -5,7 +5,8 @@ Hydra's ``ConfigStore`` (:mod:`torchrl.trainers.algorithms.configs`). :func:`reg
 adds sbrl's to the same groups, built on TorchRL's base classes, so that a user's config can put
 an sbrl env next to TorchRL's collector config:
 
-* group ``env``, name ``sbrl_safe_control``: :class:`SafeControlEnvConfig` (:func:`make_env`);
+* group ``env``, name ``sbrl_safe_control``: :class:`SafeControlEnvConfig` (:func:`make_env`), a
+  built-in system by name or a system of your own (``system``);
 * group ``loss``, names ``sbrl_sde_model``, ``sbrl_barrier``, ``sbrl_soft_barrier_policy``: the
   three losses of the method, as partial configs that take their networks (and ``seed``,
   ``expectation``) at instantiation;
@@ -34,23 +35,76 @@ import inspect
 from dataclasses import dataclass, field
 from typing import Any
 
+from hydra.utils import get_class
 from torchrl.trainers.algorithms.configs.envs import EnvConfig
 from torchrl.trainers.algorithms.configs.objectives import LossConfig
 
-from sbrl.envs import make
+from sbrl._validation import check_bool
+from sbrl.envs import ControlSystem, SafeControlEnv, make
 from sbrl.modules.expectation import GaussianExpectation
 from sbrl.objectives import BarrierLoss, SDEModelLoss, SoftBarrierPolicyLoss
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes
 
 
-def make_env(name: str, batch_size=None, device: str = "cpu", seed: int | None = None, process_noise: bool = True, overrides: dict | None = None):
-    """:func:`sbrl.envs.make` with the system's constructor overrides as one mapping (a config node)."""
-    return make(name, batch_size=batch_size, device=device, seed=seed, process_noise=process_noise, **dict(overrides or {}))
+def make_env(
+    name: str, batch_size=None, device: str = "cpu", seed: int | None = None, process_noise: bool = True,
+    overrides: dict | None = None, system=None,
+):
+    """A batched sbrl env: the built-in system ``name`` (:func:`sbrl.envs.make`), or a system of your own.
+
+    ``system`` is a :class:`~sbrl.envs.ControlSystem` (what Hydra builds from a node with a
+    ``_target_``) or the import path of a ``ControlSystem`` subclass (``"mypkg.walls.Wall"``), built
+    with ``overrides`` as its constructor arguments; ``name`` then only labels the runs.
+
+    Example:
+        >>> make_env("wall", batch_size=2, system="sbrl.envs.SDE2D", overrides={"noise": 0.1}).system.noise_std
+        tensor([0.0000, 0.1000])
+    """
+    if system is None:
+        return make(name, batch_size=batch_size, device=device, seed=seed, process_noise=process_noise, **dict(overrides or {}))
+    system = resolve_system(system, overrides)
+    return SafeControlEnv(system, batch_size=batch_size, device=device, seed=seed, process_noise=check_bool("process_noise", process_noise))
+
+
+def system_class(system) -> type:
+    """The ``ControlSystem`` subclass named by ``system``: an import path, a config node with ``_target_``, or an instance.
+
+    Raises ``ValueError`` naming the path when it cannot be imported or is no ``ControlSystem``.
+    """
+    if isinstance(system, ControlSystem):
+        return type(system)
+    path = system.get("_target_") if hasattr(system, "get") else system
+    if not isinstance(path, str):
+        raise ValueError(f"env.real.system={system!r} is invalid: expected the import path of a ControlSystem subclass or a node with _target_.")
+    try:
+        cls = get_class(path)
+    except Exception as err:  # hydra raises ImportError or ValueError, with the cause chained
+        raise ValueError(f"env.real.system: cannot import {path!r} ({err}); is its module on PYTHONPATH?") from None
+    if not (isinstance(cls, type) and issubclass(cls, ControlSystem)):
+        raise ValueError(f"env.real.system: {path!r} is {cls!r}, not a subclass of sbrl.envs.ControlSystem.")
+    return cls
+
+
+def resolve_system(system, overrides: dict | None = None) -> ControlSystem:
+    """A ``ControlSystem`` from an instance (``overrides`` must then be empty) or an import path (built with ``overrides``)."""
+    if isinstance(system, ControlSystem):
+        if overrides:
+            raise ValueError(
+                f"env.real.overrides={dict(overrides)!r} cannot be applied to a system built from its own node; "
+                "put the constructor arguments in env.real.system."
+            )
+        return system
+    return system_class(system)(**dict(overrides or {}))
 
 
 @dataclass
 class SafeControlEnvConfig(EnvConfig):
-    """A batched sbrl system (:func:`sbrl.envs.make`): ``name``, copies, device, seed, noise switch, overrides."""
+    """A batched sbrl system: ``name``, copies, device, seed, noise switch, overrides, and ``system`` for one of your own.
+
+    ``system`` (default ``None``: the built-in system ``name``) is a ``ControlSystem`` node with a
+    ``_target_`` (Hydra builds it) or the import path of a ``ControlSystem`` subclass (built with
+    ``overrides``); see :func:`make_env`.
+    """
 
     name: str = "sde2d"
     batch_size: Any = None
@@ -58,6 +112,7 @@ class SafeControlEnvConfig(EnvConfig):
     seed: Any = None
     process_noise: bool = True
     overrides: dict = field(default_factory=dict)
+    system: Any = None
     _target_: str = "sbrl.configs.make_env"
 
 

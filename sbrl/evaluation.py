@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import torch
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.trainers import TrainerHookBase
 
@@ -50,10 +51,22 @@ class SafetyEvaluation:
         return asdict(self)
 
 
-def _evaluation_env(env: SafeControlEnv, episodes: int, seed: int, process_noise: bool = True) -> SafeControlEnv:
-    if not isinstance(env, SafeControlEnv):
-        raise TypeError(f"env must be a SafeControlEnv (see sbrl.envs.make), got {type(env).__name__}.")
-    return SafeControlEnv(env.system, batch_size=episodes, device=env.device, seed=seed, process_noise=process_noise)
+def check_evaluation_env(env) -> SafeControlEnv:
+    """The :class:`SafeControlEnv` under ``env`` (itself, or the base of a ``TransformedEnv`` over one); ``TypeError`` otherwise."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if not isinstance(base, SafeControlEnv):
+        raise TypeError(
+            f"env must be a SafeControlEnv (see sbrl.envs.make) or a TransformedEnv over one, got {type(env).__name__}"
+            + (f" over {type(base).__name__}" if base is not env else "") + "."
+        )
+    return base
+
+
+def _evaluation_env(env, episodes: int, seed: int, process_noise: bool = True):
+    """A fresh copy of ``env`` at ``episodes`` copies with its own seed; a ``TransformedEnv`` keeps a clone of its transforms."""
+    base = check_evaluation_env(env)
+    fresh = SafeControlEnv(base.system, batch_size=episodes, device=base.device, seed=seed, process_noise=process_noise)
+    return TransformedEnv(fresh, env.transform.clone()) if isinstance(env, TransformedEnv) else fresh
 
 
 @torch.no_grad()
@@ -69,7 +82,7 @@ def rollout_policy(env: SafeControlEnv, policy, episodes: int = 500, seed: int =
         td.set("observation", start.to(td.device))
         td = copy_env.reset(td, set_state=True)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        return copy_env.rollout(copy_env.horizon, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
+        return copy_env.rollout(check_evaluation_env(copy_env).horizon, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
 
 
 def evaluate_policy(env: SafeControlEnv, policy, episodes: int = 500, seed: int = 0) -> SafetyEvaluation:
@@ -232,8 +245,14 @@ class SafetyEvaluationHook(TrainerHookBase):
     ``{prefix}/safe_rate``, ``{prefix}/safe_rate_ci_low``, ``{prefix}/return_mean`` and
     ``{prefix}/return_std``, which the trainer logs. The last evaluation is kept in ``last``.
 
+    TorchRL's ``Trainer`` sends a logged value to its logger only once ``log_interval`` frames have
+    passed since the key was last written (10,000 by default): with smaller batches most of this
+    hook's values stay in the trainer's history but miss the logger, so build the trainer with
+    ``log_interval`` at most the frames per batch (``sbrl-train`` uses 0).
+
     Args:
-        env (SafeControlEnv): the real env (copied at the evaluation batch size).
+        env (SafeControlEnv): the real env (copied at the evaluation batch size), or a
+            ``TransformedEnv`` over one (its transforms are cloned onto the copy).
         policy: the policy to evaluate (deterministic mode).
         interval (int): evaluate every ``interval`` calls. Default 1.
         episodes (int): trajectories per evaluation. Default 500.
@@ -242,6 +261,7 @@ class SafetyEvaluationHook(TrainerHookBase):
     """
 
     def __init__(self, env: SafeControlEnv, policy, interval: int = 1, episodes: int = 500, seed: int = 0, prefix: str = "eval"):
+        check_evaluation_env(env)  # at construction, not after the first batch has been trained on
         self.env = env
         self.policy = policy
         self.interval = check_positive_int("interval", interval)

@@ -109,6 +109,9 @@ def plot_barrier_levels(ax, barrier, spec, dims: tuple[int, int] = (0, 1), names
     ax.figure.colorbar(filled, ax=ax, label="B(s)")
     draw_set(ax, spec.unsafe_set, dims, fill=False, ec="tab:red", lw=1.5, label="unsafe set")
     draw_set(ax, spec.initial_set, dims, fill=False, ec="white", lw=1.5, label="initial set")
+    # the drawn sets may run far off S (a half-space is clipped at +-1e3): the picture is S's box
+    ax.set_xlim(float(low[dims[0]]), float(high[dims[0]]))
+    ax.set_ylim(float(low[dims[1]]), float(high[dims[1]]))
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     ax.set_title(title, fontsize=9)

@@ -1,12 +1,13 @@
 """``sbrl-table DIR...``: the paper's Table 1 from the ``metrics.json`` files of sbrl-train runs.
 
     sbrl-table multirun/train/2026-12-15_10-00-00 results/train      # any number of directories
-    sbrl-table results/train --csv table.csv --png sample_efficiency.png
+    sbrl-table results/train --csv table.csv --png sample_efficiency.png   # also the CSV and the plot
 
 Rows: s_e, 1 - eta (the soft barrier's practical bound) and J; columns: the systems; one line per
 method with mean (std) over seeds, the number of seeds, the real env steps and the training wall
-time per cell. Printed as Markdown and as CSV; the PNG shows s_e against real env steps per method
-(the training-time evaluations: sample efficiency).
+time per cell (a seed counts once per cell; runs of a system under other overrides are kept apart).
+Printed as Markdown and as CSV; ``--png`` saves s_e against real env steps per method (the
+training-time evaluations: sample efficiency).
 """
 
 from __future__ import annotations
@@ -49,14 +50,50 @@ def _order(values, preferred) -> list:
     return [v for v in preferred if v in values] + sorted(v for v in values if v not in preferred)
 
 
-def summarize(runs: list[dict]) -> dict:
-    """``{(algo, system): cell}`` with mean/std per metric, seeds, mean real env steps and wall time."""
-    groups = defaultdict(list)
+def system_label(run: dict) -> str:
+    """The table's name of a run's system: its name, plus its constructor overrides or own class when it has them.
+
+    Two runs are the same system only when their name, overrides and ``system`` node agree, so a
+    run with ``noise=0.1`` is not averaged with the default ``sde2d``.
+
+    Example:
+        >>> system_label({"system": "sde2d", "config": {"env": {"real": {"overrides": {}}}}})
+        'sde2d'
+        >>> system_label({"system": "sde2d", "config": {"env": {"real": {"overrides": {"noise": 0.1}}}}})
+        'sde2d{noise=0.1}'
+    """
+    real = run.get("config", {}).get("env", {}).get("real", {})
+    parts = [f"{k}={v}" for k, v in sorted((real.get("overrides") or {}).items())]
+    system = real.get("system")
+    if system is not None:
+        parts.insert(0, system.get("_target_", str(system)) if isinstance(system, dict) else str(system))
+    return run["system"] + ("{" + ",".join(parts) + "}" if parts else "")
+
+
+def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {message}", file=sys.stderr)) -> dict:
+    """``{(algo, system label): cell}`` with mean/std per metric, seeds, mean real env steps and wall time.
+
+    A seed counts once per cell: a second run of the same method, system and seed is left out with
+    a warning naming both files (the first in path order is kept). Runs whose system shares a name
+    but not its configuration get their own labels (:func:`system_label`), with a warning.
+    """
+    groups = defaultdict(dict)
+    labels = defaultdict(set)
     for run in runs:
-        groups[(run["algo"], run["system"])].append(run)
+        label = system_label(run)
+        labels[run["system"]].add(label)
+        cell = groups[(run["algo"], label)]
+        if run["seed"] in cell:
+            warn(f"{run['_path']} repeats seed {run['seed']} of {run['algo']} on {label} ({cell[run['seed']]['_path']}); it is left out.")
+            continue
+        cell[run["seed"]] = run
+    for name, variants in sorted(labels.items()):
+        if len(variants) > 1:
+            warn(f"runs named {name!r} differ in their system's configuration; they are kept apart as {sorted(variants)}.")
     cells = {}
-    for key, members in groups.items():
-        cell = {"seeds": sorted(m["seed"] for m in members)}
+    for key, by_seed in groups.items():
+        members = [by_seed[k] for k in sorted(by_seed)]
+        cell = {"seeds": sorted(by_seed)}
         for label, field, scale, _ in METRICS:
             values = [scale * m[field] for m in members if m.get(field) is not None]
             if values:
@@ -114,11 +151,11 @@ def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
     """s_e against real env steps per method (mean over seeds of the training-time evaluations), a panel per system."""
     from sbrl.plotting import plt, save_figure
 
-    systems = _order({r["system"] for r in runs}, SYSTEM_ORDER)
+    systems = _order({system_label(r) for r in runs}, SYSTEM_ORDER)
     fig, axes = plt.subplots(1, len(systems), figsize=(4 * len(systems), 3.2), squeeze=False)
     for ax, system in zip(axes[0], systems):
-        for algo in _order({r["algo"] for r in runs if r["system"] == system}, ALGO_ORDER):
-            curves = [r.get("evaluations", []) for r in runs if r["system"] == system and r["algo"] == algo]
+        for algo in _order({r["algo"] for r in runs if system_label(r) == system}, ALGO_ORDER):
+            curves = [r.get("evaluations", []) for r in runs if system_label(r) == system and r["algo"] == algo]
             points = defaultdict(list)
             for curve in curves:
                 for e in curve:
@@ -138,7 +175,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="sbrl-table", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("directories", nargs="+", type=Path, help="sbrl-train run or sweep directories")
     parser.add_argument("--csv", type=Path, default=None, help="also write the CSV here")
-    parser.add_argument("--png", type=Path, default=Path("sample_efficiency.png"), help="the sample-efficiency plot")
+    parser.add_argument("--png", type=Path, default=None, help="also save the sample-efficiency plot here")
     args = parser.parse_args(argv)
     try:
         runs = find_metrics(args.directories)
@@ -152,7 +189,8 @@ def main(argv=None) -> int:
     print(text, end="")
     if args.csv is not None:
         args.csv.write_text(text)
-    print(f"\n{len(runs)} runs; sample efficiency plot: {plot_sample_efficiency(runs, args.png)}")
+    plot = f"; sample efficiency plot: {plot_sample_efficiency(runs, args.png)}" if args.png is not None else ""
+    print(f"\n{len(runs)} runs{plot}")
     return 0
 
 

@@ -30,7 +30,7 @@ import hydra.core.hydra_config
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sbrl.configs import register_configs
+from sbrl.configs import register_configs, system_class
 from sbrl.envs.registry import SYSTEMS
 from sbrl.evaluation import rollout_policy, summarize_rollout
 from sbrl.trainers.algorithms import ALGORITHMS, TrainingRun
@@ -55,11 +55,21 @@ def check_train_config(cfg: DictConfig) -> None:
         >>> check_train_config(cfg)
         Traceback (most recent call last):
         ...
-        ValueError: env.real.name='pendulum' is unknown; choose one of sde2d, cartpole, rocket, quadrotor (env=<name>).
+        ValueError: env.real.name='pendulum' is unknown; choose one of sde2d, cartpole, rocket, quadrotor (env=<name>), or give a system of your own in env.real.system (README: Your own system).
     """
-    name = cfg.env.real.name
-    if name not in SYSTEMS:
-        raise ValueError(f"env.real.name={name!r} is unknown; choose one of {', '.join(SYSTEMS)} (env=<name>).")
+    name, system = cfg.env.real.name, cfg.env.real.get("system")
+    if system is None and name not in SYSTEMS:
+        raise ValueError(
+            f"env.real.name={name!r} is unknown; choose one of {', '.join(SYSTEMS)} (env=<name>), "
+            "or give a system of your own in env.real.system (README: Your own system)."
+        )
+    if system is not None:
+        cls = system_class(system)
+        if name in SYSTEMS:
+            raise ValueError(
+                f"env.real.name={name!r} is a built-in system's name, but env.real.system gives {cls.__qualname__}: "
+                "name your own system differently, so that its runs are not counted as the built-in one's."
+            )
     if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool) or cfg.seed < 0:
         raise ValueError(f"seed={cfg.seed!r} is invalid: expected an integer >= 0.")
     try:

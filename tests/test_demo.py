@@ -60,3 +60,21 @@ def test_draw_set_draws_the_unsafe_parts_on_the_plotted_plane():
     assert draw_set(ax, make_system("cartpole").safety_spec.unsafe_set, (0, 1)) == [(-3.0, -0.75, None, None)]
     assert len(ax.patches) == 3
     plt.close(fig)
+
+
+def test_barrier_level_sets_of_a_half_space_unsafe_set_span_the_state_space():
+    import math
+
+    import matplotlib.pyplot as plt
+
+    from sbrl.envs import Box, Product, SafetySpec
+    from sbrl.modules import SoftBarrier
+    from sbrl.plotting import plot_barrier_levels
+
+    spec = SafetySpec(2, initial_set=Box([-1.1, -0.05], [-0.9, 0.05]),
+                      unsafe_set=Product([Box([1.0], [math.inf], dims=(0,), sample_high=[3.0])], state_dim=2),
+                      state_space=Box([-3.0, -2.0], [3.0, 2.0]), reward=lambda s, a: -s[..., 0].abs())
+    fig, ax = plt.subplots()
+    plot_barrier_levels(ax, SoftBarrier.from_spec(spec, hidden=8), spec, resolution=20)
+    assert ax.get_xlim() == (-3.0, 3.0) and ax.get_ylim() == (-2.0, 2.0)  # not +-1000 from the clipped half-space
+    plt.close(fig)

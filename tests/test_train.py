@@ -227,3 +227,20 @@ def test_sbrl_env_config_composes_with_torchrl_collector_config():
     collector.shutdown()
     assert batch.numel() == 40 and batch["next", "observation"].shape[-1] == 4
     assert torch.isfinite(batch["next", "unsafe_margin"]).all()
+
+
+@pytest.mark.parametrize("name", ["sde2d", "cartpole", "rocket", "quadrotor"])
+def test_the_env_files_override_example_composes_and_reaches_the_system(name):
+    """Each conf/env file's comment gives a +env.real.overrides... example; it must work as written."""
+    import re
+
+    text = (CONFIG_DIR / "env" / f"{name}.yaml").read_text()
+    example = re.search(r"(\+env\.real\.overrides\.(\w+)=([\d.]+))", text)
+    assert example, f"conf/env/{name}.yaml has no override example"
+    override, key, value = example.groups()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train", overrides=[f"env={name}", override])
+    noise = instantiate(cfg.env.real).system.noise_std.tolist()
+    default = instantiate(cfg.env.real, overrides={}).system.noise_std.tolist()
+    assert key.endswith("noise") and float(value) not in default
+    assert any(abs(v - float(value)) < 1e-6 for v in noise), (override, noise)

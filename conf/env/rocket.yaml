@@ -8,7 +8,7 @@ real:
   batch_size: 64            # real trajectories collected per outer iteration
   device: ${device}
   seed: ${seed}
-  overrides: {}             # system constructor overrides, e.g. {noise: 0.1}
+  overrides: {}             # system constructor overrides: +env.real.overrides.position_noise=0.2 (the + adds a key)
 
 iterations: 8               # the soft barrier's outer iterations: with real.batch_size, the real-data budget
                             # that the baselines' batches are sized by (algo/ppo_lag.yaml, algo/focops.yaml)

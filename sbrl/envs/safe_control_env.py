@@ -170,3 +170,13 @@ class SafeControlEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         seed_generator(self.rng, seed)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """``nn.Module.load_state_dict``, except that an empty state leaves the env as built.
+
+        The env's only tensors are the system's constants (action bounds, noise levels), set by its
+        constructor. TorchRL's ``Collector`` saves an empty env state for a plain (untransformed)
+        env and loads it back strictly, so without this a stock ``Trainer`` over a ``SafeControlEnv``
+        could save its ``state_dict`` but never load it.
+        """
+        return super().load_state_dict(state_dict, strict=strict and len(state_dict) > 0, assign=assign)

@@ -26,7 +26,7 @@ from torchrl.modules import AdditiveGaussianModule
 from torchrl.trainers import Trainer, TrainerHookBase, UpdateWeights
 
 from sbrl.evaluation import SafetyEvaluation, SafetyEvaluationHook
-from sbrl.plotting import plot_curves, plot_trajectories, save_figure
+from sbrl.plotting import plot_curves, plot_series, plot_trajectories, save_figure
 from sbrl.trainers.checkpointing import CheckpointHook
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.selection import PolicySelection
@@ -176,10 +176,15 @@ class TrainingRun:
         imagined = self.imagined_states()
         panels = 1 if imagined is None else 2
         fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 3.8), squeeze=False)
-        plot_trajectories(axes[0][0], states, unsafe, spec.unsafe_set, names=names,
-                          title=f"real, {cfg.env.real.name}, {cfg.algo.name}: safe {100 * (1 - unsafe.float().mean()):.1f}%")
+        title = f"real, {cfg.env.real.name}, {cfg.algo.name}: safe {100 * (1 - unsafe.float().mean()):.1f}%"
+        runs = [(axes[0][0], states, unsafe, title)]
         if imagined is not None:
-            plot_trajectories(axes[0][1], imagined, torch.zeros(imagined.shape[0], dtype=torch.bool), spec.unsafe_set, names=names, title="imagined (model)")
+            runs.append((axes[0][1], imagined, torch.zeros(imagined.shape[0], dtype=torch.bool), "imagined (model)"))
+        for ax, trajectories, flags, label in runs:
+            if system.state_dim == 1:  # one coordinate: against the step
+                plot_series(ax, trajectories[..., 0], flags, names[0], title=label)
+            else:
+                plot_trajectories(ax, trajectories, flags, spec.unsafe_set, names=names, title=label)
         return save_figure(fig, run_dir / "trajectories.png")
 
     def curves_plot(self, run_dir: Path) -> Path | None:

@@ -1,0 +1,45 @@
+"""sbrl-table on hand-written metrics files: a seed counts once, systems under other configurations stay apart, no stray files."""
+
+import json
+
+
+from sbrl.table import main as table_main
+from sbrl.table import summarize
+
+
+def write_run(directory, algo="soft_barrier", system="sde2d", seed=0, safe_rate=1.0, overrides=None, system_node=None):
+    directory.mkdir(parents=True)
+    real = {"name": system, "overrides": overrides or {}, "system": system_node}
+    metrics = {"system": system, "algo": algo, "seed": seed, "safe_rate": safe_rate, "return_mean": -70.0 - seed,
+               "practical_bound": 0.99, "real_env_steps": 100, "timing": {"train_seconds": 1.0}, "config": {"env": {"real": real}}}
+    (directory / "metrics.json").write_text(json.dumps(metrics))
+
+
+def test_a_repeated_seed_counts_once_with_a_warning(tmp_path, capsys):
+    write_run(tmp_path / "a", seed=0, safe_rate=1.0)
+    write_run(tmp_path / "b", seed=0, safe_rate=0.0)
+    write_run(tmp_path / "c", seed=1, safe_rate=1.0)
+    assert table_main([str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    assert "2 seeds" in captured.out and "| s_e | soft_barrier | 100.0% (0.0) |" in captured.out
+    assert "repeats seed 0" in captured.err and "b/metrics.json" in captured.err
+
+
+def test_runs_of_a_system_under_other_overrides_or_another_class_are_kept_apart(tmp_path, capsys):
+    write_run(tmp_path / "plain", seed=0)
+    write_run(tmp_path / "noisy", seed=0, safe_rate=0.5, overrides={"noise": 0.1})
+    cells = summarize([json.loads((tmp_path / d / "metrics.json").read_text()) | {"_path": d} for d in ("plain", "noisy")])
+    assert set(cells) == {("soft_barrier", "sde2d"), ("soft_barrier", "sde2d{noise=0.1}")}
+    assert "differ in their system's configuration" in capsys.readouterr().err
+    write_run(tmp_path / "own", system="wall", system_node={"_target_": "mypkg.Wall"})
+    assert table_main([str(tmp_path)]) == 0
+    assert "wall{mypkg.Wall}" in capsys.readouterr().out
+
+
+def test_no_plot_is_written_unless_asked(tmp_path, monkeypatch):
+    write_run(tmp_path / "runs" / "a")
+    monkeypatch.chdir(tmp_path)
+    assert table_main([str(tmp_path / "runs")]) == 0
+    assert not list(tmp_path.rglob("*.png"))
+    assert table_main([str(tmp_path / "runs"), "--png", str(tmp_path / "eff.png")]) == 0
+    assert (tmp_path / "eff.png").stat().st_size > 1000
