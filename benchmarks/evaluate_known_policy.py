@@ -11,7 +11,7 @@ README come from this script:
 import time, torch
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from sbrl.demo import ConstantPlusLinear
+from sbrl.control import LinearFeedback
 from sbrl.envs import SDEModelEnv, make
 from sbrl.evaluation import evaluate_policy, practical_lower_bound
 from sbrl.trainers.model_phase import collect_transitions, fit_model
@@ -21,7 +21,7 @@ from sbrl.objectives import SDEModelLoss
 t0 = time.time()
 torch.manual_seed(0)
 real = make("sde2d", batch_size=64, seed=0)
-policy = TensorDictModule(ConstantPlusLinear([[-0.5, -3.3]], [0.0]), in_keys=["observation"], out_keys=["action"])
+policy = TensorDictModule(LinearFeedback([[0.5, 3.3]], [0.0, 0.0], [0.0], [-5.0], [5.0]), in_keys=["observation"], out_keys=["action"])
 result = evaluate_policy(real, policy, episodes=500, seed=0)
 print(f"s_e = {result.safe_rate:.3f}, 95% CI [{result.ci_low:.3f}, {result.ci_high:.3f}], "
       f"J = {result.return_mean:.1f} ± {result.return_std:.1f}")

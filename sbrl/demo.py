@@ -1,9 +1,9 @@
-"""Roll out every benchmark system under a simple hand-written policy and print its safe rate.
+"""Roll out every benchmark system under its reference controller and print its safe rate and return.
 
 This is the quick check that the install works (``python -m sbrl.demo``, a Hydra app configured by
-``conf/demo.yaml``); the policies are not
-learned: a slow linear stabiliser for ``sde2d``, zero force for ``cartpole``, zero thrust for
-``rocket`` and hover thrust for ``quadrotor``.
+``conf/demo.yaml``); the policies are not learned: the hand-written controllers of
+:mod:`sbrl.control` (LQR on ``sde2d`` and ``cartpole``, a position PD on ``rocket``, a cascaded PD
+on ``quadrotor``), the bars a learned policy must clear.
 """
 
 from __future__ import annotations
@@ -15,54 +15,31 @@ import hydra
 import hydra.core.hydra_config
 
 import torch
-from tensordict.nn import TensorDictModule
 from omegaconf import DictConfig
-from torch import nn
 
+from sbrl.control import REFERENCE_CONTROLLERS, reference_controller
 from sbrl.envs import make
-from sbrl.stats import clopper_pearson
+from sbrl.evaluation import summarize_rollout
 
 CONFIG_DIR = Path(__file__).resolve().parent / "conf"
 
 
-class ConstantPlusLinear(nn.Module):
-    """``a = offset + gain @ s``: a fixed, hand-written policy."""
-
-    def __init__(self, gain, offset):
-        super().__init__()
-        self.register_buffer("gain", torch.as_tensor(gain, dtype=torch.float32))
-        self.register_buffer("offset", torch.as_tensor(offset, dtype=torch.float32))
-
-    def forward(self, state):
-        return self.offset + state @ self.gain.T
-
-
-DEMO_POLICIES = {
-    "sde2d": ("linear u = -0.5 s1 - 3.3 s2", [[-0.5, -3.3]], [0.0]),
-    "cartpole": ("zero force", [[0.0] * 4], [0.0]),
-    "rocket": ("zero thrust", [[0.0] * 13] * 3, [0.0] * 3),
-    "quadrotor": ("hover thrust 2.5", [[0.0] * 13] * 4, [2.5] * 4),
-}
-
-
 def run_demo(episodes: int = 500, seed: int = 0, systems=None, device="cpu") -> list[dict]:
-    """Safe rate (with a 95% Clopper–Pearson interval) and mean return of each demo policy."""
+    """Safe rate (with a 95% Clopper–Pearson interval) and mean return of each system's reference controller."""
     rows = []
-    for name in systems or DEMO_POLICIES:
-        label, gain, offset = DEMO_POLICIES[name]
+    for name in systems or REFERENCE_CONTROLLERS:
+        label = REFERENCE_CONTROLLERS[name][0]
         env = make(name, batch_size=episodes, seed=seed, device=device)
-        policy = TensorDictModule(ConstantPlusLinear(gain, offset).to(env.device), in_keys=["observation"], out_keys=["action"])
+        policy = reference_controller(env)
         start = time.perf_counter()
         with torch.no_grad():
             td = env.rollout(env.horizon, policy, break_when_any_done=False)
         seconds = time.perf_counter() - start
-        safe = int((td["next", "cost"].amax(dim=(-2, -1)) == 0).sum())
-        low, high = clopper_pearson(safe, episodes)
-        ret = td["next", "reward"].sum(dim=(-2, -1))
+        result = summarize_rollout(td)
         states = torch.cat((td["observation"][:, :1], td["next", "observation"]), dim=1)
         rows.append(
-            dict(system=name, policy=label, safe_rate=safe / episodes, ci=(low, high),
-                 ret_mean=float(ret.mean()), ret_std=float(ret.std()), seconds=seconds,
+            dict(system=name, policy=label, safe_rate=result.safe_rate, ci=(result.ci_low, result.ci_high),
+                 ret_mean=result.return_mean, ret_std=result.return_std, seconds=seconds, **env.system.task_metrics(states),
                  _states=states, _unsafe=td["next", "cost"].amax(dim=(-2, -1)) > 0, _env=env)
         )
     return rows
@@ -92,13 +69,13 @@ def save_results(rows: list[dict], out_dir: Path) -> tuple[Path, Path]:
 
 def format_table(rows: list[dict], episodes: int) -> str:
     lines = [
-        f"{'system':<10} {'policy':<30} {'safe rate':>9}  {'95% CI':<17} {'return':>16} {'time':>7}",
-        "-" * 96,
+        f"{'system':<10} {'policy':<42} {'safe rate':>9}  {'95% CI':<17} {'return':>16} {'time':>7}",
+        "-" * 108,
     ]
     for r in rows:
         ci = f"[{100 * r['ci'][0]:.1f}, {100 * r['ci'][1]:.1f}]%"
         lines.append(
-            f"{r['system']:<10} {r['policy']:<30} {100 * r['safe_rate']:>8.1f}%  {ci:<17} "
+            f"{r['system']:<10} {r['policy']:<42} {100 * r['safe_rate']:>8.1f}%  {ci:<17} "
             f"{r['ret_mean']:>9.1f} ± {r['ret_std']:<5.1f} {r['seconds']:>6.2f}s"
         )
     lines.append(f"({episodes} real trajectories per system, full horizon, noise on)")

@@ -92,9 +92,9 @@ def evaluate_policy(env: SafeControlEnv, policy, episodes: int = 500, seed: int 
 
     Example:
         >>> from tensordict.nn import TensorDictModule
+        >>> from sbrl.control import LinearFeedback
         >>> from sbrl.envs import make
-        >>> from sbrl.demo import ConstantPlusLinear
-        >>> policy = TensorDictModule(ConstantPlusLinear([[-0.5, -3.3]], [0.0]), ["observation"], ["action"])
+        >>> policy = TensorDictModule(LinearFeedback([[0.5, 3.3]], [0.0, 0.0], [0.0], [-5.0], [5.0]), ["observation"], ["action"])
         >>> result = evaluate_policy(make("sde2d"), policy, episodes=100, seed=0)
         >>> result.safe_rate, round(result.ci_low, 3)
         (1.0, 0.964)

@@ -19,8 +19,9 @@ def test_default_config_is_valid_and_covers_every_system():
 
 def test_demo_rows_match_the_spec_facts():
     rows = {r["system"]: r for r in run_demo(episodes=200, seed=0)}
-    # a slow linear gain is safe on sde2d (method.md, section 8); the falling pole drags the cart into Su
-    assert rows["sde2d"]["safe_rate"] >= 0.99
+    # the reference controllers: safe on sde2d, rocket and quadrotor; catching the pole drags the cart into Su
+    for name in ("sde2d", "rocket", "quadrotor"):
+        assert rows[name]["safe_rate"] == 1.0, name
     assert rows["cartpole"]["safe_rate"] < 0.5
     low, high = rows["sde2d"]["ci"]
     assert low <= rows["sde2d"]["safe_rate"] <= high

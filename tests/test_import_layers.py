@@ -12,6 +12,7 @@ LAYERS = [
     ("sbrl._validation", "sbrl.stats"),
     ("sbrl.modules",),
     ("sbrl.envs",),
+    ("sbrl.control",),
     ("sbrl.objectives",),
     ("sbrl.trainers.common", "sbrl.trainers.model_phase", "sbrl.trainers.barrier_phase", "sbrl.trainers.policy_phase",
      "sbrl.trainers.soft_barrier_stepper", "sbrl.trainers.cmdp_stepper", "sbrl.trainers.replay", "sbrl.trainers.selection",
