@@ -14,7 +14,8 @@
   (the paper's practical bound, divided by lam_u = min B on the enlarged Su as Ville's inequality
   asks), the bound ``1 - eta / lam_u`` and Kushner's finite-horizon c-martingale bound
   ``1 - (eta + c T) / lam_u``, each flagged valid when it is at most the measured s_e.
-* :class:`SafetyEvaluationHook`: the same evaluation as a TorchRL trainer hook.
+* :class:`SafetyEvaluationHook`: the same evaluation as a TorchRL trainer hook;
+  :class:`ModelMismatchHook`: Delta under the current policy, every iteration, as one.
 """
 
 from __future__ import annotations
@@ -285,6 +286,53 @@ class SafetyEvaluationHook(TrainerHookBase):
         return out
 
     def register(self, trainer, name: str = "safety_evaluation") -> None:
+        trainer.register_module(name, self)
+        trainer.register_op("post_steps_log", self)
+
+    def state_dict(self) -> dict:
+        return {"count": self.count}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.count = int(state_dict["count"])
+
+
+class ModelMismatchHook(TrainerHookBase):
+    """Delta under the current policy (:func:`model_mismatch`) as a TorchRL trainer hook: how far the model is off where the policy goes.
+
+    Registered at ``"post_steps_log"``; every ``interval``-th call it measures Delta from
+    ``episodes`` noise-free paired rollouts and returns ``{prefix}/delta_<coordinate>`` for the
+    coordinates that define Su (those the practical bound dilates). Like :func:`model_mismatch`, it
+    needs the real system run without noise, which only a simulator allows.
+
+    Args:
+        env (SafeControlEnv): the real env.
+        model_env: the model env.
+        policy: the policy (deterministic mode).
+        interval (int): measure every ``interval`` calls. Default 1.
+        episodes (int): paired rollouts. Default 100.
+        seed (int): seed of the start states; each measurement adds its call count.
+        prefix (str): log-name prefix. Default ``"model"``.
+    """
+
+    def __init__(self, env, model_env, policy, interval: int = 1, episodes: int = 100, seed: int = 0, prefix: str = "model"):
+        check_evaluation_env(env)
+        self.env, self.model_env, self.policy = env, model_env, policy
+        self.interval = check_positive_int("interval", interval)
+        self.episodes = check_positive_int("episodes", episodes)
+        self.seed, self.prefix, self.count = int(seed), prefix, 0
+        system = check_evaluation_env(env).system
+        self.dims = sorted(system.safety_spec.unsafe_set.dims)
+        self.names = [system.state_names[d] for d in self.dims]
+
+    def __call__(self, batch=None) -> dict | None:
+        out = None
+        if self.count % self.interval == 0:
+            delta = model_mismatch(self.env, self.model_env, self.policy, self.episodes, seed=self.seed + self.count)
+            out = {f"{self.prefix}/delta_{name}": float(delta[d]) for d, name in zip(self.dims, self.names)}
+        self.count += 1
+        return out
+
+    def register(self, trainer, name: str = "model_mismatch") -> None:
         trainer.register_module(name, self)
         trainer.register_op("post_steps_log", self)
 

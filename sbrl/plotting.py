@@ -128,8 +128,11 @@ def plot_series(ax, values: torch.Tensor, unsafe: torch.Tensor, ylabel: str, tit
 
 
 def plot_curves(history: dict[str, list[float]], keys: Sequence[str], path: str | Path) -> Path | None:
-    """One panel per logged value in ``keys`` (those present in ``history``) against its log index."""
-    present = [k for k in keys if history.get(k)]
+    """One panel per logged value in ``keys`` (those present in ``history``; ``prefix*`` matches every key starting so) against its log index."""
+    present = []
+    for key in keys:
+        matches = sorted(k for k in history if k.startswith(key[:-1])) if key.endswith("*") else [key]
+        present += [k for k in matches if history.get(k) and k not in present]
     if not present:
         return None
     fig, axes = plt.subplots(1, len(present), figsize=(3.2 * len(present), 2.8), squeeze=False)

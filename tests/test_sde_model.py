@@ -350,3 +350,74 @@ def test_fit_model_progress_is_throttled_when_piped(capsys):
     fit_model(SDEModelLoss(NeuralSDE(1, 1, hidden=8, depth=1), dt=0.1), buffer, steps=400, batch_size=16, progress=True)
     err = capsys.readouterr().err
     assert "model" in err and err.count("nll=") <= 20, f"{err.count('nll=')} postfix updates for 400 steps"
+
+
+# -- the model in the loop: known normalisation, the data rule, the per-iteration schedule ------------
+@pytest.mark.parametrize("name", ["sde2d", "cartpole", "rocket", "quadrotor"])
+def test_the_known_normalisation_covers_s_whatever_the_first_data(name):
+    env = make(name, batch_size=4, seed=0)
+    spec, system = env.safety_spec, env.system
+    sde = NeuralSDE(system.state_dim, system.action_dim, input_clip=1.0)
+    far = collect_transitions(env, 4 * system.horizon)  # random actions: data far from covering S
+    sde.fit_normalization(far["observation"], far["action"], far["next", "observation"], system.dt,
+                          state_box=spec.state_box(), action_box=(system.action_low, system.action_high))
+    low, high = spec.state_box()
+    corners = torch.stack((low, high))
+    torch.testing.assert_close(sde.state_norm(corners), torch.tensor([[-1.0], [1.0]]).expand(2, system.state_dim))
+    inside = spec.sample_state_space(256, torch.Generator().manual_seed(0))
+    assert bool((sde._state_input(inside).abs() <= 1).all()), "every state of S is seen unclamped"
+    torch.testing.assert_close(sde.action_norm(torch.stack((system.action_low, system.action_high))).abs(), torch.ones(2, system.action_dim))
+
+
+def test_fit_model_drops_transitions_that_leave_s():
+    spec_box = Box([-1.0], [1.0])
+    s = torch.cat((torch.linspace(-0.9, 0.9, 256), torch.full((256,), 50.0))).unsqueeze(-1)
+    a = torch.zeros_like(s)
+    data = TensorDict({"observation": s, "action": a, ("next", "observation"): s * 0.9}, [512])
+    rb = ReplayBuffer(storage=LazyTensorStorage(1000))
+    rb.extend(data)
+    sde = NeuralSDE(1, 1, hidden=8, depth=1)
+    fit_model(SDEModelLoss(sde, dt=0.1), rb, steps=2, state_space=spec_box)
+    # the velocities' normalisation saw only the transitions inside S: (0.9 s - s) / 0.1 = -s for |s| < 1
+    assert float(sde.velocity_norm.mean.abs()) < 0.05 and float(sde.velocity_norm.scale) < 1.0
+    outside = ReplayBuffer(storage=LazyTensorStorage(1000))
+    outside.extend(data[256:])
+    with pytest.raises(ValueError, match="none of the 256 real transitions stays inside"):
+        fit_model(SDEModelLoss(NeuralSDE(1, 1), dt=0.1), outside, steps=2, state_space=spec_box)
+
+
+def test_the_model_learning_rate_restarts_every_iteration():
+    from sbrl.modules import DeterministicPolicy, SoftBarrier
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from sbrl.trainers import PhaseSizes, SoftBarrierStepper
+
+    def lr_after_two_iterations(restart: bool) -> list[float]:
+        real = make("sde2d", batch_size=8, seed=0)
+        model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), batch_size=None, seed=0)
+        policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+        rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+        rb.extend(collect_transitions(real, 800))
+        sizes = PhaseSizes(model_steps=20, model_lr_decay=0.9, model_lr_restart=restart, barrier_steps=2, policy_steps=1,
+                           policy_batch_size=4, imagined_episodes=4)
+        stepper = SoftBarrierStepper(SDEModelLoss(model.sde, dt=model.dt), BarrierLoss(barrier, model, policy),
+                                     SoftBarrierPolicyLoss(policy, barrier, model, horizon=5), rb, sizes, seed=0)
+        lrs = []
+        for _ in range(2):
+            stepper.step(None, None)
+            lrs.append(stepper.model_optimizer.param_groups[0]["lr"])
+        return lrs
+
+    restarted, decayed = lr_after_two_iterations(True), lr_after_two_iterations(False)
+    assert restarted[0] == pytest.approx(1e-3 * 0.9**20) and restarted[1] == pytest.approx(restarted[0])
+    assert decayed[1] == pytest.approx(1e-3 * 0.9**40)
+
+
+def test_the_clamp_box_makes_the_model_outside_s_its_value_at_the_edge():
+    sde = NeuralSDE(2, 1, hidden=8, depth=1)
+    s = torch.randn(64, 2)
+    sde.fit_normalization(s, torch.randn(64, 1), s + 0.1, 0.1, clamp_box=([-1.0, -2.0], [1.0, 2.0]))
+    a = torch.zeros(2, 1)
+    far, edge = torch.tensor([[50.0, -9.0], [0.5, 7.0]]), torch.tensor([[1.0, -2.0], [0.5, 2.0]])
+    with torch.no_grad():
+        torch.testing.assert_close(sde.drift(far, a), sde.drift(edge, a))
+        torch.testing.assert_close(sde.diffusion(far), sde.diffusion(edge))

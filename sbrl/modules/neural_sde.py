@@ -150,6 +150,9 @@ class NeuralSDE(nn.Module):
         self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
         self.register_buffer("diffusion_scale", torch.ones(state_dim))
         self.register_buffer("normalization_fitted", torch.tensor(False))
+        # the raw state is clamped to this box before normalisation (none until fit_normalization gets one)
+        self.register_buffer("clamp_low", torch.full((state_dim,), -math.inf))
+        self.register_buffer("clamp_high", torch.full((state_dim,), math.inf))
         self.control_affine = bool(control_affine)
         if self.control_affine:
             # f(s, a) = f0(s) + G(s) a: one MLP of s gives f0 and the d x m input matrix G.
@@ -178,14 +181,38 @@ class NeuralSDE(nn.Module):
 
     # -- normalisation ---------------------------------------------------------------------------
     @torch.no_grad()
-    def fit_normalization(self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor, dt: float) -> None:
-        """Fit the input and output normalisations from transitions ``(s, a, s')`` of step ``dt``."""
+    def fit_normalization(
+        self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor, dt: float,
+        state_box=None, action_box=None, clamp_box=None,
+    ) -> None:
+        """Fit the input and output normalisations from transitions ``(s, a, s')`` of step ``dt``.
+
+        The inputs' normalisations come from the data, or from known boxes where given:
+        ``state_box = (low, high)`` (the box of S) and ``action_box`` (the action bounds) map onto
+        ``[-1, 1]``, so they cover the whole task whatever the first data visited, and
+        ``input_clip`` then counts half-widths of S. The outputs' scales (velocities, diffusion)
+        always come from the data. ``clamp_box = (low, high)`` clamps the raw state into that box
+        before it is normalised (the model outside S is its value at S's nearest point), whatever
+        the normalisation.
+        """
         dt = check_positive_float("dt", dt)
         self._check(states, actions)
         check_last_dim("next_states", next_states, self.state_dim)
         check_finite("next_states", next_states)
-        self.state_norm.fit(states)
-        self.action_norm.fit(actions)
+        if state_box is None:
+            self.state_norm.fit(states)
+        else:
+            self.state_norm.fit_box(*state_box)
+        if action_box is None:
+            self.action_norm.fit(actions)
+        else:
+            self.action_norm.fit_box(*action_box)
+        if clamp_box is not None:
+            low, high = (torch.as_tensor(x, dtype=self.clamp_low.dtype, device=self.clamp_low.device).reshape(-1) for x in clamp_box)
+            check_last_dim("clamp_box low", low, self.state_dim)
+            check_last_dim("clamp_box high", high, self.state_dim)
+            self.clamp_low.copy_(low)
+            self.clamp_high.copy_(high)
         increments = (next_states - states).reshape(-1, self.state_dim)
         self.velocity_norm.fit(increments / dt)
         self.diffusion_scale.copy_((increments.std(0) / math.sqrt(dt)).clamp_min(self.diffusion_floor))
@@ -200,7 +227,7 @@ class NeuralSDE(nn.Module):
             check_finite("action", action)
 
     def _state_input(self, state: torch.Tensor) -> torch.Tensor:
-        s = self.state_norm(state)
+        s = self.state_norm(torch.maximum(torch.minimum(state, self.clamp_high), self.clamp_low))
         return s if self.input_clip is None else s.clamp(-self.input_clip, self.input_clip)
 
     def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -45,6 +45,25 @@ class Normalizer(nn.Module):
         self.mean.copy_(flat.mean(0))
         self.scale.copy_(flat.std(0).clamp_min(self.min_scale))
 
+    @torch.no_grad()
+    def fit_box(self, low, high) -> None:
+        """Set mean and scale from a known box: its centre and half-width (the box maps onto [-1, 1]).
+
+        Example:
+            >>> norm = Normalizer(2)
+            >>> norm.fit_box([-3.0, 0.0], [3.0, 10.0])
+            >>> norm.normalize(torch.tensor([[3.0, 0.0]]))
+            tensor([[ 1., -1.]])
+        """
+        low = torch.as_tensor(low, dtype=self.mean.dtype, device=self.mean.device).reshape(-1)
+        high = torch.as_tensor(high, dtype=self.mean.dtype, device=self.mean.device).reshape(-1)
+        if low.numel() != self.size or high.numel() != self.size or not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
+            raise ValueError(f"fit_box needs {self.size} finite bounds per side, got low={low.tolist()}, high={high.tolist()}.")
+        if not bool((high > low).all()):
+            raise ValueError(f"fit_box needs low < high, got low={low.tolist()}, high={high.tolist()}.")
+        self.mean.copy_((low + high) / 2)
+        self.scale.copy_(((high - low) / 2).clamp_min(self.min_scale))
+
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.scale
 

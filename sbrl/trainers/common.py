@@ -31,7 +31,8 @@ class SeedStream(enum.IntEnum):
     Per run (``derived_seed(seed, stream)``): ``EVALUATION`` (training-time evaluations),
     ``MODEL_ENV`` (the model env's initial generator), ``NETWORKS`` (initial weights),
     ``BARRIER_LOSS`` (the barrier loss's initial generator), ``BOUND`` (the final bound's
-    retraining and samples), ``FINAL_REFIT`` (the model's final refit), ``FINAL_EVALUATION`` (the
+    retraining and samples), ``FINAL_REFIT`` (the model's final refit), ``MODEL_MISMATCH`` (the start
+    states of the per-iteration Delta), ``FINAL_EVALUATION`` (the
     reported measurement's fresh evaluation seeds).
     """
 
@@ -47,6 +48,7 @@ class SeedStream(enum.IntEnum):
     MINIBATCH_ORDER = 9
     BOUND = 11
     FINAL_REFIT = 12
+    MODEL_MISMATCH = 13
     FINAL_EVALUATION = 10**6
 
 

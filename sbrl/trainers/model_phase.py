@@ -36,6 +36,48 @@ def collect_transitions(env: EnvBase, frames: int, policy=None) -> TensorDictBas
     return data.reshape(-1)
 
 
+def model_region(spec, margin: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The box ``(low, high)`` the model is fitted and evaluated in: S's box enlarged by ``margin`` half-widths on every side.
+
+    ``margin=0`` is S's box itself; the default 1 doubles it about its centre, so that a competent
+    policy that briefly leaves S (a quadrotor faster than S's velocity bound) keeps its data, while
+    a cart driven hundreds of metres away does not.
+
+    Example:
+        >>> from sbrl.envs import make_system
+        >>> model_region(make_system("cartpole").safety_spec)[1]
+        tensor([ 6.0000,  6.2832, 10.0000, 10.0000])
+    """
+    if not margin >= 0:
+        raise ValueError(f"margin={margin!r} is invalid: expected a number >= 0 (half-widths of S's box).")
+    low, high = spec.state_box()
+    half = (high - low) / 2
+    return low - margin * half, high + margin * half
+
+
+def transitions_inside(data: TensorDictBase, loss: SDEModelLoss, state_space) -> TensorDictBase:
+    """The transitions of ``data`` (flat) whose state and next state both lie in ``state_space``.
+
+    Raises ``ValueError`` when none does (the real data never visited S: check the env or the sets).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from sbrl.envs import Box
+        >>> from sbrl.modules import NeuralSDE
+        >>> s = torch.tensor([[0.0], [0.5], [2.0]])
+        >>> data = TensorDict({"observation": s, "action": torch.zeros(3, 1), ("next", "observation"): s + 0.6}, [3])
+        >>> transitions_inside(data, SDEModelLoss(NeuralSDE(1, 1), dt=0.1), Box([-1.0], [1.0]))["observation"]
+        tensor([[0.]])
+    """
+    inside = state_space.contains(loss.get_input(data, "observation")) & state_space.contains(loss.get_input(data, "next_observation"))
+    if not bool(inside.any()):
+        raise ValueError(
+            f"none of the {data.shape[0]} real transitions stays inside the state space S; the model has nothing "
+            "to fit. Check the system's sets, or fit on all transitions (state_space=None)."
+        )
+    return data[inside]
+
+
 @dataclass
 class FitResult:
     """What :func:`fit_model` measured: the loss per step and the last diagnostics."""
@@ -56,14 +98,26 @@ def fit_model(
     refit_normalization: bool | None = None,
     explode_factor: float = 1e3,
     progress: bool = False,
+    state_space=None,
+    state_box=None,
+    action_box=None,
+    clamp_box=None,
 ) -> FitResult:
     """Take ``steps`` gradient steps of ``loss`` (an :class:`SDEModelLoss`) on batches from ``buffer``.
 
     Only the model's parameters move (``loss.sde``); pass the trainer's ``optimizer`` to keep its
     state across calls, or let this create an Adam with ``lr``. The model's normalisations are
-    fitted on everything in the buffer first when ``refit_normalization`` is ``True``, or, by default
-    (``None``), only if they were never fitted (``sde.normalization_fitted``): refitting later moves
-    the function the trained weights compute.
+    fitted on the training transitions first when ``refit_normalization`` is ``True``, or, by
+    default (``None``), only if they were never fitted (``sde.normalization_fitted``): refitting
+    later moves the function the trained weights compute. ``state_box`` and ``action_box``
+    (``(low, high)``: the box of S, the action bounds) make the inputs' normalisations those known
+    boxes instead of the data's, and ``clamp_box`` clamps the model's state input into a box (see
+    :meth:`~sbrl.modules.NeuralSDE.fit_normalization`).
+
+    The data rule: with ``state_space`` (a :class:`~sbrl.envs.StateSet`, the task's S), a
+    transition whose state or next state lies outside S is dropped; the model is fitted on the rest
+    only. Such transitions teach nothing about the region the task lives in, and on an unstable
+    system (a cart driven hundreds of metres away) they dominate the loss and the normalisation.
 
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
@@ -77,9 +131,12 @@ def fit_model(
         optimizer: optimiser over ``loss.sde.parameters()``; default Adam(lr).
         lr: learning rate of the default optimiser.
         scheduler: a learning-rate scheduler of ``optimizer``, stepped after every step.
-        refit_normalization: fit the normalisations on the buffer's content first (see above).
+        refit_normalization: fit the normalisations on the training transitions first (see above).
         explode_factor: divergence threshold (see above).
         progress: show a tqdm bar.
+        state_space: S; transitions leaving it are dropped (see above). ``None``: all are used.
+        state_box, action_box: known boxes for the inputs' normalisations (see above).
+        clamp_box: the box the model's state input is clamped into (see above).
 
     Example:
         >>> from tensordict import TensorDict
@@ -98,11 +155,13 @@ def fit_model(
     if len(buffer) == 0:
         raise ValueError("the replay buffer is empty; collect real transitions before fitting the model.")
     sde = loss.sde
+    data = None if state_space is None else transitions_inside(buffer[:], loss, state_space)
     if refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted)):
-        everything: TensorDictBase = buffer[:]
+        everything: TensorDictBase = buffer[:] if data is None else data
         sde.fit_normalization(
             loss.get_input(everything, "observation"), loss.get_input(everything, "action"),
-            loss.get_input(everything, "next_observation"), loss.dt,
+            loss.get_input(everything, "next_observation"), loss.dt, state_box=state_box, action_box=action_box,
+            clamp_box=clamp_box,
         )
     if optimizer is None:
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
@@ -112,7 +171,8 @@ def fit_model(
     # bar stays readable instead of writing a postfix update per step
     bar = tqdm(range(steps), desc="model", disable=not progress, leave=False, mininterval=1.0)
     for step in bar:
-        out = loss(buffer.sample(batch_size))
+        batch = buffer.sample(batch_size) if data is None else data[torch.randint(data.shape[0], (batch_size,), device=data.device)]
+        out = loss(batch)
         value = out["loss_model_nll"]
         v = guarded_step(optimizer, value, guard, step)
         if scheduler is not None:

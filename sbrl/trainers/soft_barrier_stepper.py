@@ -10,12 +10,13 @@ from torchrl.data import ReplayBuffer
 from torchrl.trainers import OptimizationStepper
 
 from sbrl._validation import check_fraction, check_positive_float, check_positive_int
+from sbrl.envs.sets import Box
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
 from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
-from sbrl.trainers.model_phase import fit_model
+from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
 
 
@@ -31,6 +32,18 @@ class PhaseSizes:
         model_batch_size: replayed transitions per model step.
         model_lr: Adam learning rate of the model.
         model_lr_decay: exponential decay of the model's learning rate per step (1: none).
+        model_lr_restart: the decay starts again from ``model_lr`` at every iteration (``True``), so
+            the model keeps learning as the policy reaches new states; ``False``: one decay over the
+            whole run.
+        model_data: ``"state_space"``: transitions that leave the model's region are dropped from
+            its data (the rule of :func:`~sbrl.trainers.model_phase.fit_model`) and its state input
+            is clamped to the region; ``"all"``: every transition, no clamp.
+        model_region_margin: the region is S's box enlarged by this many half-widths on every side
+            (:func:`~sbrl.trainers.model_phase.model_region`; 0: S's box).
+        model_normalization: ``"data"``: the model's inputs are normalised by the first data it is
+            fitted on (inside S with ``model_data="state_space"``); ``"state_space"``: by the box of
+            S and the action bounds. On the reference controllers' data the first fits markedly
+            better (``benchmarks/model_quality.py``).
         barrier_steps: barrier steps per iteration (K_barrier).
         barrier_batch_size: visited states per barrier step.
         barrier_lr: Adam learning rate of the barrier.
@@ -47,6 +60,10 @@ class PhaseSizes:
     model_batch_size: int = 512
     model_lr: float = 1e-3
     model_lr_decay: float = 0.997
+    model_lr_restart: bool = True
+    model_data: str = "state_space"
+    model_region_margin: float = 1.0
+    model_normalization: str = "data"
     barrier_steps: int = 200
     barrier_batch_size: int = 512
     barrier_lr: float = 1e-3
@@ -64,6 +81,13 @@ class PhaseSizes:
         for name in ("model_lr", "barrier_lr", "policy_lr", "policy_grad_clip"):
             check_positive_float(name, getattr(self, name))
         check_fraction("model_lr_decay", self.model_lr_decay)
+        if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
+            raise ValueError(f"model_region_margin={self.model_region_margin!r} is invalid: expected a number >= 0.")
+        for name in ("model_data", "model_normalization"):
+            value = getattr(self, name)
+            if value not in ("state_space", "all" if name == "model_data" else "data"):
+                choices = ("state_space", "all") if name == "model_data" else ("state_space", "data")
+                raise ValueError(f"{name}={value!r} is unknown; choose one of {choices}.")
         check_fraction("state_space_share", self.state_space_share, low_open=False)
         check_fraction("replay_share", self.replay_share, low_open=False)
         if self.state_space_share + self.replay_share > 1:
@@ -80,8 +104,11 @@ class SoftBarrierStepper(OptimizationStepper):
     with ``optim_steps_per_batch=1``: each collected batch (one outer iteration; the replay buffer is
     extended by a ``batch_process`` hook before this runs) triggers one :meth:`step`, which
 
-    1. fits the model for ``model_steps`` likelihood steps on the accumulated replay buffer
-       (:func:`~sbrl.trainers.model_phase.fit_model`; only the model moves);
+    1. scores the newest real batch under the current model (``model/heldout_nll``: data the model
+       has not been fitted on yet), then fits the model for ``model_steps`` likelihood steps on the
+       accumulated replay buffer (:func:`~sbrl.trainers.model_phase.fit_model`; only the model
+       moves; the learning rate restarts each iteration and transitions leaving S are dropped, as
+       ``sizes`` says);
     2. trains the barrier for ``barrier_steps`` steps on imagined, replayed and S-sampled states
        (:func:`~sbrl.trainers.barrier_phase.fit_barrier`; model and policy frozen by the loss);
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
@@ -154,15 +181,60 @@ class SoftBarrierStepper(OptimizationStepper):
         self.model_env.rng.manual_seed(derived_seed(self.seed, k, SeedStream.MODEL_NOISE))
         self.barrier_loss.generator.manual_seed(derived_seed(self.seed, k, SeedStream.BARRIER_SAMPLES))
 
+    @torch.no_grad()
+    def heldout_nll(self, batch: TensorDictBase | None) -> float:
+        """The model's NLL of the newest real batch before it is fitted on it (NaN before the first fit or without a batch).
+
+        Only transitions the model is fitted on count (those inside its region with ``model_data="state_space"``).
+        """
+        if batch is None or not bool(self.model_loss.sde.normalization_fitted):
+            return float("nan")
+        flat, region = batch.reshape(-1), self.model_region()
+        if region is not None:
+            try:
+                flat = transitions_inside(flat, self.model_loss, Box(*region))
+            except ValueError:
+                return float("nan")
+        return float(self.model_loss(flat.to(self.model_env.device))["loss_model_nll"])
+
+    def _fit_model(self):
+        s = self.sizes
+        if s.model_lr_restart:
+            for group in self.model_optimizer.param_groups:
+                group["lr"] = group["initial_lr"] = s.model_lr
+            self.model_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.model_optimizer, gamma=s.model_lr_decay)
+        return self.fit_model(s.model_steps, s.model_batch_size, optimizer=self.model_optimizer, scheduler=self.model_scheduler)
+
+    def fit_model(self, steps: int, batch_size: int, **kwargs):
+        """:func:`~sbrl.trainers.model_phase.fit_model` on the replay buffer under this loop's data rule and normalisation.
+
+        ``kwargs`` go to ``fit_model`` (an optimiser and scheduler, or ``lr`` for a fresh Adam): the
+        final measurement refits the model this way.
+        """
+        s, spec = self.sizes, self.model_env.safety_spec
+        known, region = s.model_normalization == "state_space", self.model_region()
+        return fit_model(
+            self.model_loss, self.replay_buffer, steps, batch_size, explode_factor=self.explode_factor,
+            state_space=None if region is None else Box(*region),
+            state_box=spec.state_box() if known else None,
+            action_box=(self.model_env.action_low, self.model_env.action_high) if known else None,
+            clamp_box=region,
+            **kwargs,
+        )
+
+    def model_region(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The box the model is fitted in (``None`` with ``model_data="all"``)."""
+        if self.sizes.model_data != "state_space":
+            return None
+        return model_region(self.model_env.safety_spec, self.sizes.model_region_margin)
+
     def step(self, trainer, sub_batch: TensorDictBase | None) -> TensorDict:
-        """Run the three phases once; ``sub_batch`` is unused (the phases read the replay buffer)."""
+        """Run the three phases once; ``sub_batch`` (the newest real batch) is only scored, the phases read the replay buffer."""
         self._reseed()
         s = self.sizes
-        fit = fit_model(
-            self.model_loss, self.replay_buffer, s.model_steps, s.model_batch_size,
-            optimizer=self.model_optimizer, scheduler=self.model_scheduler, explode_factor=self.explode_factor,
-        )
-        metrics = {"model/nll": fit.nll[-1], "model/mse": fit.mse, "model/pred_std": fit.pred_std}
+        heldout = self.heldout_nll(sub_batch)
+        fit = self._fit_model()
+        metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std}
 
         policy = self.policy_loss.policy
         replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None

@@ -116,8 +116,10 @@ def stock_trainer(cfg: DictConfig, collector, loss, stepper, total_frames: int, 
     )
 
 
-def attach_common_hooks(cfg, trainer, collector, real_env, policy, barrier, replay, run_dir: Path, extra, eta, eta_label: str = "eta") -> tuple:
-    """Replay buffer (if any), weight sync, evaluation, selection, progress and checkpoint hooks, in this order."""
+def attach_common_hooks(
+    cfg, trainer, collector, real_env, policy, barrier, replay, run_dir: Path, extra, eta, eta_label: str = "eta", diagnostics=(),
+) -> tuple:
+    """Replay buffer (if any), weight sync, evaluation, the algorithm's ``diagnostics`` hooks, selection, progress and checkpoint hooks, in this order."""
     if replay is not None:
         replay.register(trainer)
     UpdateWeights(collector, 1).register(trainer)
@@ -125,6 +127,8 @@ def attach_common_hooks(cfg, trainer, collector, real_env, policy, barrier, repl
         real_env, policy, interval=cfg.evaluation.every, episodes=cfg.evaluation.episodes, seed=derived_seed(cfg.seed, SeedStream.EVALUATION)
     )
     evaluation.register(trainer)
+    for hook in diagnostics:
+        hook.register(trainer)
     selection = PolicySelection(evaluation, policy, barrier if barrier is not None else torch.nn.Module(), cfg.selection.rule, cfg.selection.min_safe_rate)
     selection.register(trainer)
     ProgressDescription(evaluation, eta, eta_label).register(trainer)

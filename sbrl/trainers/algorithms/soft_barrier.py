@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sbrl.configs import BarrierLossConfig
 from sbrl.envs import SDEModelEnv
-from sbrl.evaluation import SafetyEvaluation, practical_lower_bound
+from sbrl.evaluation import ModelMismatchHook, SafetyEvaluation, practical_lower_bound
 from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
 from sbrl.objectives import SDEModelLoss
 from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
@@ -21,10 +21,9 @@ from sbrl.trainers.algorithms.common import (
 )
 from sbrl.trainers.barrier_phase import imagined_states
 from sbrl.trainers.common import SeedStream, derived_seed
-from sbrl.trainers.model_phase import fit_model
 from sbrl.trainers.replay import AccumulatingReplay
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
-from sbrl.trainers.trainer_state import last_logged
+from sbrl.trainers.trainer_state import last_logged, log_history
 
 
 def loss_kwargs(node: DictConfig) -> dict:
@@ -42,7 +41,8 @@ class SoftBarrierRun(TrainingRun):
     replay: AccumulatingReplay = None
     barrier_loss_kwargs: dict = None
 
-    curves = ("eval/safe_rate", "eval/return_mean", "barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll")
+    curves = ("eval/safe_rate", "eval/return_mean", "barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll",
+              "model/heldout_nll", "model/delta_*")
 
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The practical bound of the selected policy (``algo.bound``), after a longer model fit on the run's real data."""
@@ -50,14 +50,20 @@ class SoftBarrierRun(TrainingRun):
         if bound_cfg.model_steps:
             # the loop's decayed learning rate leaves the model under-fitted where the last policies went
             torch.manual_seed(derived_seed(cfg.seed, SeedStream.FINAL_REFIT))
-            fit_model(self.model_loss, self.replay.buffer, bound_cfg.model_steps, bound_cfg.model_batch_size, lr=bound_cfg.model_lr)
+            self.trainer.optimization_stepper.fit_model(bound_cfg.model_steps, bound_cfg.model_batch_size, lr=bound_cfg.model_lr)
         bound = practical_lower_bound(
             self.real_env, self.model_env, self.policy, self.barrier, steps=bound_cfg.steps, episodes=bound_cfg.episodes,
             batch_size=bound_cfg.batch_size, seed=derived_seed(cfg.seed, SeedStream.BOUND), safe_rate=evaluation.safe_rate,
             loss_kwargs=dict(self.barrier_loss_kwargs, **bound_cfg.loss), pin_unsafe=bound_cfg.pin_unsafe,
             state_space_share=bound_cfg.state_space_share,
         )
-        return {"bound": {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()}, "practical_bound": bound.practical}
+        history = log_history(self.trainer)
+        diagnostics = {k: [finite(v) for v in vs] for k, vs in history.items() if k.startswith("model/")}
+        return {
+            "bound": {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()},
+            "practical_bound": bound.practical,
+            "model_diagnostics": diagnostics,  # per iteration: the fitted and held-out NLL, Delta under the current policy
+        }
 
     @torch.no_grad()
     def imagined_states(self) -> torch.Tensor:
@@ -92,8 +98,10 @@ class SoftBarrierAlgorithm:
         algo = cfg.algo
         PhaseSizes(**algo.loop)
         for key, value in algo.networks.items():
-            if key != "barrier_pin_unsafe":
+            if key not in ("barrier_pin_unsafe", "model_input_clip"):
                 positive_int(f"algo.networks.{key}", value)
+        if not algo.networks.model_input_clip > 0:
+            raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
         if algo.expectation.rule not in ("quadrature", "monte_carlo"):
             raise ValueError(f"algo.expectation.rule={algo.expectation.rule!r} is unknown; choose quadrature or monte_carlo.")
         unknown = sorted(set(algo.bound.loss) - set(OmegaConf.structured(BarrierLossConfig)))
@@ -116,7 +124,7 @@ class SoftBarrierAlgorithm:
         real = make_real_env(cfg)
         device = real.device
         system = real.system
-        sde = NeuralSDE(system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth).to(device)
+        sde = NeuralSDE(system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip).to(device)
         model_env = SDEModelEnv.from_env(real, sde, batch_size=None, device=device, seed=derived_seed(cfg.seed, SeedStream.MODEL_ENV))
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth).to(device)
         barrier = SoftBarrier.from_spec(
@@ -136,8 +144,10 @@ class SoftBarrierAlgorithm:
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
         )
         trainer = stock_trainer(cfg, collector, policy_loss, stepper, total_frames, run_dir)
+        mismatch = ModelMismatchHook(real, model_env, policy, seed=derived_seed(cfg.seed, SeedStream.MODEL_MISMATCH))
         evaluation, selection, checkpoint = attach_common_hooks(
-            cfg, trainer, collector, real, policy, barrier, replay, run_dir, extra, lambda: last_logged(trainer, "barrier/eta_hat")
+            cfg, trainer, collector, real, policy, barrier, replay, run_dir, extra, lambda: last_logged(trainer, "barrier/eta_hat"),
+            diagnostics=[mismatch],
         )
         return SoftBarrierRun(
             trainer=trainer, real_env=real, policy=policy, evaluation=evaluation, selection=selection, checkpoint=checkpoint,

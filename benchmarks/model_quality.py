@@ -1,0 +1,101 @@
+"""How accurate the world model is where a competent policy goes: Delta under each system's reference controller.
+
+    python benchmarks/model_quality.py                    # every system, both data pipelines
+    python benchmarks/model_quality.py --systems cartpole --steps 2000
+
+Per system: the real data the soft barrier uses today (sde2d 38,400 transitions, cartpole 64,000,
+rocket 20,480, quadrotor 40,960), collected by the reference controller (sbrl.control) plus the
+collector's Gaussian exploration noise (0.1 of the action half-range); a default NeuralSDE fitted
+for --steps Adam steps (batch 512, lr 1e-3 decaying by 0.999 a step), once per pipeline:
+
+* ``data``: the old pipeline, inputs normalised by the data, every transition used, clamp at 6 std;
+* ``state_space``: inputs normalised by S's box and the action bounds, transitions leaving S
+  dropped, clamp at S's edge;
+* ``data_in_s``: inputs normalised by the data inside S's box, transitions leaving the box dropped,
+  the raw state clamped to the box and the normalised one at 6 std;
+* ``data_near_s``: the same with S's box enlarged by one half-width on every side (twice its size
+  about its centre; the default of sbrl-train).
+
+It prints the one-step NLL gap to the true transition density on held-out data of the same
+controller (per noisy coordinate, nats), Delta (noise-free paired rollouts of the controller over
+the full horizon, 100 starts from S0) on the coordinates that define Su with its norm, and the fit
+time, with torch.get_num_threads(). Targets (the world-model issue): cartpole Delta_x <= 0.1, rocket
+||Delta_r|| <= 1.0, quadrotor ||Delta_position|| <= 0.5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from sbrl.control import reference_controller
+from sbrl.envs import Box, SDEModelEnv, make
+from sbrl.evaluation import model_mismatch
+from sbrl.modules import NeuralSDE
+from sbrl.objectives import SDEModelLoss
+from sbrl.stats import gaussian_nll
+from sbrl.trainers.algorithms.common import exploration_policy
+from sbrl.trainers.model_phase import collect_transitions, fit_model, model_region
+
+BUDGET = {"sde2d": 38_400, "cartpole": 64_000, "rocket": 20_480, "quadrotor": 40_960}
+
+
+def fit(name: str, train, pipeline: str, steps: int):
+    env = make(name)
+    system, spec = env.system, env.safety_spec
+    torch.manual_seed(0)
+    box = pipeline == "state_space"
+    inside = pipeline in ("state_space", "data_in_s", "data_near_s")
+    region = model_region(spec, 1.0 if pipeline == "data_near_s" else 0.0)
+    sde = NeuralSDE(system.state_dim, system.action_dim, input_clip=1.0 if box else 6.0)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(train.shape[0]))
+    buffer.extend(train)
+    optimizer = torch.optim.Adam(sde.parameters(), lr=1e-3)
+    schedule = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.999)
+    start = time.perf_counter()
+    fit_model(
+        SDEModelLoss(sde, system.dt), buffer, steps, 512, optimizer=optimizer, scheduler=schedule,
+        state_space=Box(*region) if inside else None, state_box=spec.state_box() if box else None,
+        action_box=(system.action_low, system.action_high) if box else None, clamp_box=region if inside else None,
+    )
+    return sde, time.perf_counter() - start
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--systems", nargs="+", default=list(BUDGET))
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--pipelines", nargs="+", default=["data", "state_space", "data_in_s", "data_near_s"])
+    args = parser.parse_args(argv)
+    print(f"torch {torch.__version__}, torch.get_num_threads() = {torch.get_num_threads()}, {args.steps} steps per fit")
+    print("| system | pipeline | transitions | NLL gap per noisy coordinate (nats) | Delta on Su's coordinates | norm | fit s |")
+    print("|---|---|---|---|---|---|---|")
+    for name in args.systems:
+        probe = make(name)
+        system = probe.system
+        controller = reference_controller(probe)
+        data = []
+        for seed in (0, 1):  # training data, then held-out data of the same controller
+            env = make(name, batch_size=BUDGET[name] // system.horizon, seed=seed)
+            torch.manual_seed(seed)
+            data.append(collect_transitions(env, BUDGET[name], exploration_policy(controller, env.action_spec, 0.1)))
+        train, test = data
+        dims = sorted(system.safety_spec.unsafe_set.dims)
+        noisy = list(system.noisy_dims)
+        inside = system.safety_spec.state_space.contains(test["observation"]) & system.safety_spec.state_space.contains(test["next", "observation"])
+        s, a, s2 = test["observation"][inside], system.clip_action(test["action"][inside]), test["next", "observation"][inside]
+        for pipeline in args.pipelines:
+            sde, seconds = fit(name, train, pipeline, args.steps)
+            with torch.no_grad():
+                gap = gaussian_nll(s2, *sde.transition(s, a, system.dt))[:, noisy].mean(0) - system.transition_nll(s, a, s2).mean(0)
+            model = SDEModelEnv.from_env(make(name), sde, batch_size=None, seed=0)
+            delta = model_mismatch(make(name), model, controller, episodes=100, seed=2)[dims]
+            print(f"| {name} | {pipeline} | {train.shape[0]:,} | {[round(x, 3) for x in gap.tolist()]} | "
+                  f"{[round(x, 3) for x in delta.tolist()]} | {float(delta.norm()):.3f} | {seconds:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
