@@ -196,6 +196,9 @@ class SoftBarrierAlgoConfig:
     """The schema and defaults of ``sbrl-train algo=soft_barrier`` (the YAML holds only what differs)."""
 
     name: str = "soft_barrier"
+    # learned: the neural SDE fitted on the real data (the method); known: the system's own step as the
+    # model (sbrl.envs.KnownModelEnv: no model phase, Delta 0), the ablation that isolates the policy phase
+    model: str = "learned"
     exploration_std: float = 0.1  # the collector's Gaussian action noise, a fraction of the action half-range
     barrier: BarrierLossConfig = field(default_factory=BarrierLossConfig)
     policy: SoftBarrierPolicyLossConfig = field(default_factory=SoftBarrierPolicyLossConfig)

@@ -12,8 +12,9 @@
 * :func:`practical_lower_bound`: Su enlarged by Delta (:meth:`~sbrl.envs.SafetySpec.dilated`), a
   barrier retrained on it with the policy and the model frozen, then ``1 - max B(imagined) / lam_u``
   (the paper's practical bound, divided by lam_u = min B on the enlarged Su as Ville's inequality
-  asks), the bound ``1 - eta / lam_u`` and Kushner's finite-horizon c-martingale bound
-  ``1 - (eta + c T) / lam_u``, each flagged valid when it is at most the measured s_e.
+  asks), Ville's bound ``1 - eta / lam_u`` (only where the measured supermartingale condition
+  holds) and Kushner's finite-horizon c-martingale bound ``1 - (eta + c T) / lam_u``, each flagged
+  valid when it is at most the measured s_e and vacuous where it carries no information.
 * :class:`SafetyEvaluationHook`: the same evaluation as a TorchRL trainer hook;
   :class:`ModelMismatchHook`: Delta under the current policy, every iteration, as one.
 """
@@ -156,9 +157,23 @@ def c_martingale_bound(eta: float, c: float, horizon: int, lam_u: float) -> floa
     return min(1.0, max(0.0, 1.0 - (eta + max(c, 0.0) * horizon) / lam_u))
 
 
+BOUND_ASSUMPTIONS = {
+    "practical": "the paper's headline: needs the real system run without noise (a simulator) for Delta; "
+                 "the barrier is checked at sampled and imagined states only",
+    "ville": "needs B to be a supermartingale outside Su (reported only where the measured c T is within tolerance)",
+    "c_martingale": "Kushner's finite-horizon bound: holds with the measured largest increase c per step",
+}
+
+
 @dataclass
 class PracticalBound:
-    """The lower bounds of :func:`practical_lower_bound`, each with ``lam_u`` and its validity against s_e."""
+    """The lower bounds of :func:`practical_lower_bound`, each with ``lam_u``, its validity against s_e and its condition.
+
+    ``ville`` is ``None`` where its condition fails (``conditions["ville"]`` says why);
+    ``vacuous[name]`` is the reason a bound carries no information (S0 meets the enlarged Su, max B
+    reaches lam_u, the bound is 0), else ``None``; ``headline`` names the bound to report first and
+    ``assumptions`` what each one assumes.
+    """
 
     delta: list[float]
     lam_u: float
@@ -167,10 +182,14 @@ class PracticalBound:
     c: float
     horizon: int
     practical: float
-    ville: float
+    ville: float | None
     c_martingale: float
     safe_rate: float | None = None
     valid: dict = field(default_factory=dict)
+    conditions: dict = field(default_factory=dict)
+    vacuous: dict = field(default_factory=dict)
+    headline: str = "practical"
+    assumptions: dict = field(default_factory=lambda: dict(BOUND_ASSUMPTIONS))
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -191,6 +210,7 @@ def practical_lower_bound(
     pin_unsafe: bool | None = None,
     state_space_share: float = 0.25,
     progress: bool = False,
+    supermartingale_tolerance: float = 1e-3,
 ) -> PracticalBound:
     """The paper's practical safety lower bound, with Ville's and the c-martingale bound beside it.
 
@@ -207,6 +227,11 @@ def practical_lower_bound(
     (pinned with a fixed lie weight is what ``sbrl-train`` uses: unpinned with the adaptive weight,
     the copy can collapse to B = 1 everywhere, a vacuous bound). ``state_space_share`` is the share
     of the retraining states drawn from S (the rest are imagined).
+
+    No number without its condition: Ville's bound ``1 - eta / lam_u`` is reported only where the
+    measured ``c T`` is at most ``supermartingale_tolerance`` (else ``None``, with the reason in
+    ``conditions``), and a bound is flagged ``vacuous`` where S0 meets the enlarged Su, max B over the
+    imagined states reaches lam_u, or it is 0.
     """
     delta = model_mismatch(env, model_env, policy, seed=seed)
     enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
@@ -225,20 +250,75 @@ def practical_lower_bound(
         max_imagined = float(retrained.value(states).max())
         increase, _, outside = loss.increase(states)
         c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
+        s0_meets_unsafe = bool(spec.is_unsafe(spec.sample_initial(8192, generator)).any())
     horizon = int(enlarged.horizon)
-    bounds = dict(
-        practical=max(0.0, 1.0 - max_imagined / lam_u),
-        ville=max(0.0, 1.0 - eta / lam_u),
-        c_martingale=c_martingale_bound(eta, c, horizon, lam_u),
-    )
-    valid = {} if safe_rate is None else {k: bool(v <= safe_rate) for k, v in bounds.items()}
+    conditions = {}
+    ville = max(0.0, 1.0 - eta / lam_u)
+    if c * horizon > supermartingale_tolerance:
+        conditions["ville"] = (
+            f"null: B is not a supermartingale outside Su at the measured states (c = {c:.3g} per step, "
+            f"c T = {c * horizon:.3g} > tolerance {supermartingale_tolerance:.3g})"
+        )
+        ville = None
+    bounds = dict(practical=max(0.0, 1.0 - max_imagined / lam_u), ville=ville, c_martingale=c_martingale_bound(eta, c, horizon, lam_u))
+    vacuous = {}
+    for name, value in bounds.items():
+        if value is None:
+            continue
+        reason = None
+        if s0_meets_unsafe:
+            reason = "S0 meets Su enlarged by Delta"
+        elif name == "practical" and max_imagined >= lam_u:
+            reason = f"max B over the imagined states ({max_imagined:.3g}) reaches lam_u ({lam_u:.3g})"
+        elif value == 0.0:
+            reason = "the bound is 0"
+        vacuous[name] = reason
+    valid = {} if safe_rate is None else {k: bool(v <= safe_rate) for k, v in bounds.items() if v is not None}
     return PracticalBound(
         delta=[float(x) for x in delta], lam_u=lam_u, eta=eta, max_imagined=max_imagined, c=c, horizon=horizon,
-        safe_rate=safe_rate, valid=valid, **bounds,
+        safe_rate=safe_rate, valid=valid, conditions=conditions, vacuous=vacuous, **bounds,
     )
 
 
-class SafetyEvaluationHook(TrainerHookBase):
+class PeriodicMeasurementHook(TrainerHookBase):
+    """A ``post_steps_log`` trainer hook that measures every ``interval``-th call and returns what it logs.
+
+    Subclasses define :meth:`measure` (``seed`` is the hook's seed plus its call count, so every
+    measurement draws fresh states and a resumed run draws what the uninterrupted one drew); the
+    call count is the hook's ``state_dict``.
+    """
+
+    default_name = "measurement"
+    phase = "evaluation"
+
+    def __init__(self, interval: int, seed: int, prefix: str, clock=None):
+        self.interval = check_positive_int("interval", interval)
+        self.seed, self.prefix, self.count = int(seed), prefix, 0
+        self.clock = clock  # a PhaseClock (sbrl.trainers.accounting) that sums the measurement time under ``phase``
+
+    def measure(self, seed: int) -> dict:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __call__(self, batch=None) -> dict | None:
+        out = None
+        if self.count % self.interval == 0:
+            seed = self.seed + self.count
+            out = self.measure(seed) if self.clock is None else self.clock.timed(self.phase, self.measure, seed)
+        self.count += 1
+        return out
+
+    def register(self, trainer, name: str | None = None) -> None:
+        trainer.register_module(name or self.default_name, self)
+        trainer.register_op("post_steps_log", self)
+
+    def state_dict(self) -> dict:
+        return {"count": self.count}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.count = int(state_dict["count"])
+
+
+class SafetyEvaluationHook(PeriodicMeasurementHook):
     """:func:`evaluate_policy` as a TorchRL trainer hook, logged through the trainer's logger.
 
     Registered at ``"post_steps_log"`` (like TorchRL's ``LogValidationReward``): every ``interval``-th
@@ -261,42 +341,27 @@ class SafetyEvaluationHook(TrainerHookBase):
         prefix (str): log-name prefix. Default ``"eval"``.
     """
 
-    def __init__(self, env: SafeControlEnv, policy, interval: int = 1, episodes: int = 500, seed: int = 0, prefix: str = "eval"):
+    default_name = "safety_evaluation"
+
+    def __init__(self, env: SafeControlEnv, policy, interval: int = 1, episodes: int = 500, seed: int = 0, prefix: str = "eval", clock=None):
         check_evaluation_env(env)  # at construction, not after the first batch has been trained on
+        super().__init__(interval, seed, prefix, clock)
         self.env = env
         self.policy = policy
-        self.interval = check_positive_int("interval", interval)
         self.episodes = check_positive_int("episodes", episodes)
-        self.seed = int(seed)
-        self.prefix = prefix
-        self.count = 0
         self.last: SafetyEvaluation | None = None
 
-    def __call__(self, batch=None) -> dict | None:
-        out = None
-        if self.count % self.interval == 0:
-            self.last = evaluate_policy(self.env, self.policy, self.episodes, seed=self.seed + self.count)
-            out = {
-                f"{self.prefix}/safe_rate": self.last.safe_rate,
-                f"{self.prefix}/safe_rate_ci_low": self.last.ci_low,
-                f"{self.prefix}/return_mean": self.last.return_mean,
-                f"{self.prefix}/return_std": self.last.return_std,
-            }
-        self.count += 1
-        return out
-
-    def register(self, trainer, name: str = "safety_evaluation") -> None:
-        trainer.register_module(name, self)
-        trainer.register_op("post_steps_log", self)
-
-    def state_dict(self) -> dict:
-        return {"count": self.count}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        self.count = int(state_dict["count"])
+    def measure(self, seed: int) -> dict:
+        self.last = evaluate_policy(self.env, self.policy, self.episodes, seed=seed)
+        return {
+            f"{self.prefix}/safe_rate": self.last.safe_rate,
+            f"{self.prefix}/safe_rate_ci_low": self.last.ci_low,
+            f"{self.prefix}/return_mean": self.last.return_mean,
+            f"{self.prefix}/return_std": self.last.return_std,
+        }
 
 
-class ModelMismatchHook(TrainerHookBase):
+class ModelMismatchHook(PeriodicMeasurementHook):
     """Delta under the current policy (:func:`model_mismatch`) as a TorchRL trainer hook: how far the model is off where the policy goes.
 
     Registered at ``"post_steps_log"``; every ``interval``-th call it measures Delta from
@@ -314,30 +379,17 @@ class ModelMismatchHook(TrainerHookBase):
         prefix (str): log-name prefix. Default ``"model"``.
     """
 
-    def __init__(self, env, model_env, policy, interval: int = 1, episodes: int = 100, seed: int = 0, prefix: str = "model"):
-        check_evaluation_env(env)
-        self.env, self.model_env, self.policy = env, model_env, policy
-        self.interval = check_positive_int("interval", interval)
-        self.episodes = check_positive_int("episodes", episodes)
-        self.seed, self.prefix, self.count = int(seed), prefix, 0
+    default_name = "model_mismatch"
+    phase = "diagnostics"
+
+    def __init__(self, env, model_env, policy, interval: int = 1, episodes: int = 100, seed: int = 0, prefix: str = "model", clock=None):
         system = check_evaluation_env(env).system
+        super().__init__(interval, seed, prefix, clock)
+        self.env, self.model_env, self.policy = env, model_env, policy
+        self.episodes = check_positive_int("episodes", episodes)
         self.dims = sorted(system.safety_spec.unsafe_set.dims)
         self.names = [system.state_names[d] for d in self.dims]
 
-    def __call__(self, batch=None) -> dict | None:
-        out = None
-        if self.count % self.interval == 0:
-            delta = model_mismatch(self.env, self.model_env, self.policy, self.episodes, seed=self.seed + self.count)
-            out = {f"{self.prefix}/delta_{name}": float(delta[d]) for d, name in zip(self.dims, self.names)}
-        self.count += 1
-        return out
-
-    def register(self, trainer, name: str = "model_mismatch") -> None:
-        trainer.register_module(name, self)
-        trainer.register_op("post_steps_log", self)
-
-    def state_dict(self) -> dict:
-        return {"count": self.count}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        self.count = int(state_dict["count"])
+    def measure(self, seed: int) -> dict:
+        delta = model_mismatch(self.env, self.model_env, self.policy, self.episodes, seed=seed)
+        return {f"{self.prefix}/delta_{name}": float(delta[d]) for d, name in zip(self.dims, self.names)}

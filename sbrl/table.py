@@ -3,8 +3,10 @@
     sbrl-table multirun/train/2026-12-15_10-00-00 results/train      # any number of directories
     sbrl-table results/train --csv table.csv --png sample_efficiency.png   # also the CSV and the plot
 
-Rows: s_e, 1 - eta (the soft barrier's practical bound) and J; columns: the systems; one line per
-method with mean (std) over seeds, the number of seeds, the real env steps and the training wall
+Rows: s_e, 1 - eta (the soft barrier's practical bound), J and the real episodes that entered Su
+while the method learned; columns: the systems; one line per method with mean (std) over seeds,
+the number of seeds, the real env steps (training and the evaluations that chose the policy) and
+the training wall
 time per cell (a seed counts once per cell; runs of a system under other overrides are kept apart).
 Printed as Markdown and as CSV; ``--png`` saves s_e against real env steps per method (the
 training-time evaluations: sample efficiency).
@@ -99,6 +101,9 @@ def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {messag
             if values:
                 cell[label] = (statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0)
         cell["real_env_steps"] = statistics.fmean(m["real_env_steps"] for m in members)
+        unsafe = [m["training_safety"]["unsafe_episodes"] for m in members if "training_safety" in m]
+        if unsafe:  # real episodes that entered Su while the method learned (collector batches)
+            cell["unsafe_training"] = (statistics.fmean(unsafe), statistics.stdev(unsafe) if len(unsafe) > 1 else 0.0)
         cell["train_seconds"] = statistics.fmean(m["timing"]["train_seconds"] for m in members)
         cells[key] = cell
     return cells
@@ -122,6 +127,10 @@ def markdown(cells: dict) -> str:
             if any(r not in ("", "-") for r in row):
                 lines.append(f"| {label} | {algo} | " + " | ".join(row) + " |")
     for algo in algos:
+        row = [_fmt(cells[(algo, s)], "unsafe_training", "") if (algo, s) in cells else "" for s in systems]
+        if any(r not in ("", "-") for r in row):
+            lines.append(f"| unsafe episodes while training | {algo} | " + " | ".join(row) + " |")
+    for algo in algos:
         row = []
         for s in systems:
             c = cells.get((algo, s))
@@ -137,13 +146,13 @@ def csv_text(cells: dict) -> str:
     header = ["algo", "system", "seeds"]
     for label, *_ in METRICS:
         header += [f"{label} mean", f"{label} std"]
-    writer.writerow(header + ["real_env_steps", "train_seconds"])
+    writer.writerow(header + ["unsafe_training mean", "real_env_steps", "train_seconds"])
     for (algo, system) in sorted(cells, key=lambda k: (_order({k[0]}, ALGO_ORDER), k[1])):
         c = cells[(algo, system)]
         row = [algo, system, len(c["seeds"])]
         for label, *_ in METRICS:
             row += list(c.get(label, ("", "")))
-        writer.writerow(row + [round(c["real_env_steps"]), round(c["train_seconds"], 1)])
+        writer.writerow(row + [c.get("unsafe_training", ("",))[0], round(c["real_env_steps"]), round(c["train_seconds"], 1)])
     return out.getvalue()
 
 

@@ -112,6 +112,35 @@ def build_run(cfg: DictConfig, run_dir: Path) -> tuple[TrainingRun, dict | None]
     return run, state
 
 
+def real_step_accounting(cfg: DictConfig, run: TrainingRun) -> dict:
+    """Every real env step that shapes the result: the training batches, plus the training-time evaluations when the selection rule reads them.
+
+    ``selection.rule=best`` chooses among the training-time evaluations, so their episodes are data
+    and count; with ``last`` they only monitor the run and do not. The final measurement (the
+    reported s_e and J on fresh seeds) and the noise-free simulator runs behind Delta are listed,
+    not counted. ``evaluations`` gives s_e and J against the real steps counted up to each one.
+    """
+    horizon = int(run.real_env.horizon)
+    training = int(run.trainer.collected_frames)
+    per_evaluation = int(cfg.evaluation.episodes) * horizon
+    counted = cfg.selection.rule == "best"
+    evaluations = [
+        dict(h, real_env_steps=(h["iteration"] + 1) * run.frames_per_batch + (k + 1) * per_evaluation * counted)
+        for k, h in enumerate(run.selection.history)
+    ]
+    evaluation = len(evaluations) * per_evaluation
+    return {
+        "real_env_steps": training + evaluation * counted,
+        "real_env_steps_detail": {
+            "training": training, "evaluation": evaluation, "evaluation_counted": counted,
+            "final_measurement": int(cfg.final.episodes) * horizon,
+        },
+        "iterations": int(training // run.frames_per_batch),
+        # the training-time evaluations (fresh seeds in the final measurement): s_e against real env steps
+        "evaluations": evaluations,
+    }
+
+
 def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     """Measure the selected policy on fresh seeds, write ``metrics.json`` and the plots, return the metrics.
 
@@ -130,9 +159,8 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
         "safe_rate": evaluation.safe_rate, "safe_rate_ci": [evaluation.ci_low, evaluation.ci_high],
         "return_mean": evaluation.return_mean, "return_std": evaluation.return_std,
         "evaluation_episodes": evaluation.episodes, "first_unsafe_steps": evaluation.first_unsafe_steps,
-        "real_env_steps": int(run.trainer.collected_frames), "iterations": int(run.trainer.collected_frames // run.frames_per_batch),
-        # the training-time evaluations (selection only; fresh seeds above): s_e against real env steps
-        "evaluations": [dict(h, real_env_steps=(h["iteration"] + 1) * run.frames_per_batch) for h in run.selection.history],
+        **real_step_accounting(cfg, run),
+        "training_safety": dict(run.hooks.training_safety.totals, per_batch=run.hooks.training_safety.history),
     }
     states = torch.cat((real.get("observation")[:, :1], real.get(("next", "observation"))), 1).cpu()
     unsafe = real.get(("next", "cost")).squeeze(-1).amax(-1).cpu() > 0
@@ -141,10 +169,19 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     if cfg.plots:
         metrics["plots"] = [Path(p).name for p in run.plots(cfg, run_dir, states, unsafe)]
     # training (summed over resumed parts), then this measurement (selection, bound, plots)
-    metrics["timing"] = {"train_seconds": run.clock_total, "final_seconds": time.perf_counter() - started}
+    final_seconds = time.perf_counter() - started
+    metrics["timing"] = {"train_seconds": run.clock_total, "final_seconds": final_seconds,
+                         "phases": dict(run.hooks.clock.seconds, final_measurement=final_seconds)}
     metrics["config"] = OmegaConf.to_container(cfg, resolve=True)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def real_steps_text(metrics: dict) -> str:
+    detail = metrics["real_env_steps_detail"]
+    evaluation = "selection evaluations" if detail["evaluation_counted"] else "monitoring evaluations not counted"
+    return (f"{metrics['real_env_steps']:,} (training {detail['training']:,} + {evaluation} {detail['evaluation']:,}) "
+            f"over {metrics['iterations']} iterations")
 
 
 def format_summary(metrics: dict) -> str:
@@ -157,9 +194,15 @@ def format_summary(metrics: dict) -> str:
     ]
     if "bound" in metrics:
         b = metrics["bound"]
-        flag = lambda key: "valid" if b["valid"].get(key) else "INVALID (above s_e)"  # noqa: E731
+
+        def flag(key: str) -> str:
+            text = "valid" if b["valid"].get(key) else "INVALID (above s_e)"
+            return text + (f", vacuous: {b['vacuous'][key]}" if b.get("vacuous", {}).get(key) else "")
+
+        ville = f"{100 * b['ville']:.1f}%  {flag('ville')}" if b.get("ville") is not None else b.get("conditions", {}).get("ville", "null")
         rows += [
-            ("1 - eta (practical)", f"{100 * b['practical']:.1f}%  {flag('practical')}"),
+            ("1 - eta (practical)", f"{100 * b['practical']:.1f}%  {flag('practical')}  (headline: needs a simulator for Delta)"),
+            ("Ville 1 - eta/lam_u", ville),
             ("c-martingale bound", f"{100 * b['c_martingale']:.1f}%  {flag('c_martingale')}  (c={b['c']:.2g})"),
             ("Delta", ", ".join(f"{d:.3f}" for d in b["delta"])),
         ]
@@ -168,7 +211,8 @@ def format_summary(metrics: dict) -> str:
         rows.append(("pole, last 10 steps", f"mean |theta| {c['last10_abs_theta_mean']:.3f}, balanced (<0.1) in {100 * c['balanced_share']:.0f}%"))
     rows += [
         ("selected iteration", f"{metrics['selection']['iteration']} (rule: {metrics['selection']['rule']})"),
-        ("real env steps", f"{metrics['real_env_steps']:,} over {metrics['iterations']} iterations"),
+        ("real env steps", real_steps_text(metrics)),
+        ("unsafe while training", f"{metrics['training_safety']['unsafe_episodes']:,} of {metrics['training_safety']['episodes']:,} collected real episodes"),
         ("time", f"{metrics['timing']['train_seconds']:.0f} s training + {metrics['timing']['final_seconds']:.0f} s final measurement"),
     ]
     width = max(len(k) for k, _ in rows)

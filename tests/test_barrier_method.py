@@ -10,8 +10,8 @@ from torch import nn
 
 from sbrl._validation import MissingKeyError
 from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
-from sbrl.envs import Ball, Box, NormReward, Point, Product, SafetySpec, SDEModelEnv, UnitSphere, make
-from sbrl.evaluation import c_martingale_bound, evaluate_policy, summarize_rollout
+from sbrl.envs import Ball, Box, ControlSystem, NormReward, Point, Product, SafeControlEnv, SafetySpec, SDEModelEnv, UnitSphere, make
+from sbrl.evaluation import c_martingale_bound, evaluate_policy, practical_lower_bound, summarize_rollout
 from sbrl.modules import DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier, gauss_hermite, sigma_points
 from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss, smooth_max
 from sbrl.stats import clopper_pearson
@@ -317,3 +317,62 @@ def test_bad_inputs_give_clear_errors():
         evaluate_policy(model, policy, episodes=10)
     with pytest.raises(ValueError, match=r"expected a rollout of shape \(episodes, T\)"):
         summarize_rollout(TensorDict({"observation": torch.zeros(4, 2)}, [4]))
+
+
+# -- the evaluator's definitions, pinned ----------------------------------------------------------
+def test_delta_is_measured_on_noise_free_pairs():
+    """With the true sde2d dynamics and the real env's substeps as the model, noise-free pairs agree exactly;
+    pairs with independent noise would differ by the noise (tenths), so a Delta measured that way fails here."""
+    from sbrl.control import reference_controller
+    from sbrl.evaluation import model_mismatch
+
+    from sbrl.envs import SystemDynamics
+
+    real = make("sde2d")
+    model = SDEModelEnv.from_env(real, SystemDynamics(real.system), batch_size=None, seed=0, substeps=real.system.substeps)
+    policy = reference_controller(real)
+    delta = model_mismatch(real, model, policy, episodes=50, seed=0)
+    assert float(delta.max()) < 1e-4, delta
+
+
+@pytest.mark.parametrize("name", ["sde2d", "cartpole", "rocket", "quadrotor"])
+def test_the_known_model_is_the_real_system_step_for_step(name):
+    """Its own integrator, substeps and projection: the same noise-free trajectories (Delta 0), unlike a drift-only adapter on the rigid bodies."""
+    from sbrl.control import reference_controller
+    from sbrl.envs import KnownModelEnv
+    from sbrl.evaluation import model_mismatch
+
+    real = make(name)
+    delta = model_mismatch(real, KnownModelEnv.from_env(real, batch_size=None, seed=0), reference_controller(real), episodes=20, seed=0)
+    assert float(delta.max()) < 1e-4, delta
+    known = KnownModelEnv.from_env(real, batch_size=None, seed=0)
+    state = real.safety_spec.sample_initial(5)
+    action = real.system.clip_action(torch.randn(5, real.system.action_dim))
+    mean, std = known.transition(state, action)
+    torch.testing.assert_close(mean, real.system.step(state, action, noise=False))
+    torch.testing.assert_close(std, real.system.step_noise_std.expand(5, -1))
+
+
+def test_ville_is_null_where_the_supermartingale_condition_fails_and_vacuous_bounds_are_flagged():
+    """Drift +1 towards Su from -0.5: B cannot be a supermartingale there, so Ville's number is withheld."""
+    spec = SafetySpec(1, Point([-0.5]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-4.0], [1.0]), NormReward((0,)))
+    model = SDEModelEnv(ConstantDrift(1.0, 0.5), spec, [-1.0], [1.0], dt=0.1, horizon=40, batch_size=None, seed=0)
+    real = SafeControlEnv(_ConstantDriftSystem(spec, 1.0, 0.5), seed=0)
+    bound = practical_lower_bound(real, model, zero_policy(), SoftBarrier.from_spec(spec, hidden=16, depth=1), steps=50,
+                                  episodes=20, batch_size=128, seed=0, safe_rate=0.0)
+    assert bound.c * bound.horizon > 1e-3
+    assert bound.ville is None and "not a supermartingale" in bound.conditions["ville"]
+    assert "ville" not in bound.valid and bound.headline == "practical" and set(bound.assumptions) == {"practical", "ville", "c_martingale"}
+    assert bound.vacuous["practical"] is not None and bound.practical == 0.0
+
+
+class _ConstantDriftSystem(ControlSystem):
+    """The ConstantDrift dynamics as a real system (for the evaluator's noise-free Delta)."""
+
+    def __init__(self, spec, mu, sigma):
+        super().__init__(1, [-1.0], [1.0], dt=0.1, substeps=1, horizon=40, noise_std=[sigma], noise_per_substep=False,
+                         safety_spec=spec, state_names=("x",))
+        self.mu = mu
+
+    def dynamics(self, state, action):
+        return torch.full_like(state, self.mu)

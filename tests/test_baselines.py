@@ -153,7 +153,7 @@ def test_baseline_smoke_run_on_every_system(tmp_path, algo, system):
     cfg = baseline_config(f"algo={algo}", f"env={system}", "algo.iterations=1")
     metrics = run_training(cfg, tmp_path)
     assert metrics["algo"] == algo and metrics["system"] == system
-    assert metrics["real_env_steps"] == 64 * make(system).horizon
+    assert metrics["real_env_steps_detail"]["training"] == 64 * make(system).horizon
     assert 0 <= metrics["safe_rate"] <= 1 and "bound" not in metrics
     limit = {"ppo_lag": 0.0, "focops": -200.0 if system in ("rocket", "quadrotor") else -60.0}[algo]
     assert metrics["config"]["algo"]["constraint"]["limit"] == limit

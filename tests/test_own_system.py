@@ -40,7 +40,7 @@ def test_a_system_of_your_own_trains_through_the_app_under_the_joblib_launcher(u
     assert out.returncode == 0, out.stderr[-3000:]
     runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "sweep").rglob("metrics.json"))]
     assert sorted(r["seed"] for r in runs) == [0, 1]
-    assert {r["system"] for r in runs} == {"wall"} and all(r["real_env_steps"] == 2 * 16 * 40 for r in runs)
+    assert {r["system"] for r in runs} == {"wall"} and all(r["real_env_steps_detail"]["training"] == 2 * 16 * 40 for r in runs)
     assert runs[0]["config"]["env"]["real"]["system"]["_target_"] == "wall.Wall"
     table = subprocess.run([sys.executable, "-m", "sbrl.table", str(tmp_path / "sweep")], capture_output=True, text=True, env=env)
     assert table.returncode == 0 and "| metric | method | wall{wall.Wall} |" in table.stdout and "2 seeds" in table.stdout

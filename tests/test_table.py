@@ -11,7 +11,8 @@ def write_run(directory, algo="soft_barrier", system="sde2d", seed=0, safe_rate=
     directory.mkdir(parents=True)
     real = {"name": system, "overrides": overrides or {}, "system": system_node}
     metrics = {"system": system, "algo": algo, "seed": seed, "safe_rate": safe_rate, "return_mean": -70.0 - seed,
-               "practical_bound": 0.99, "real_env_steps": 100, "timing": {"train_seconds": 1.0}, "config": {"env": {"real": real}}}
+               "practical_bound": 0.99, "real_env_steps": 100, "timing": {"train_seconds": 1.0}, "config": {"env": {"real": real}},
+               "training_safety": {"episodes": 10, "unsafe_episodes": 3 + seed}}
     (directory / "metrics.json").write_text(json.dumps(metrics))
 
 
@@ -22,6 +23,7 @@ def test_a_repeated_seed_counts_once_with_a_warning(tmp_path, capsys):
     assert table_main([str(tmp_path)]) == 0
     captured = capsys.readouterr()
     assert "2 seeds" in captured.out and "| s_e | soft_barrier | 100.0% (0.0) |" in captured.out
+    assert "| unsafe episodes while training | soft_barrier | 3.5 (0.7) |" in captured.out
     assert "repeats seed 0" in captured.err and "b/metrics.json" in captured.err
 
 

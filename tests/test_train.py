@@ -47,7 +47,11 @@ def test_default_config_trains_sde2d_with_the_soft_barrier():
 def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
     metrics = run_training(train_config("plots=true"), tmp_path)
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert saved["real_env_steps"] == 2 * 8 * 100 == metrics["real_env_steps"]
+    # every real step that shapes the result: 2 batches of 8 runs, and the 2 evaluations of 20 runs the rule chooses among
+    assert saved["real_env_steps"] == 2 * 8 * 100 + 2 * 20 * 100 == metrics["real_env_steps"]
+    assert saved["real_env_steps_detail"]["training"] == 1600 and [e["real_env_steps"] for e in saved["evaluations"]] == [2800, 5600]
+    assert saved["training_safety"]["episodes"] == 16 and len(saved["training_safety"]["per_batch"]) == 2
+    assert {"collection", "model", "barrier", "policy", "evaluation", "final_measurement"} <= set(saved["timing"]["phases"])
     assert 0 <= saved["safe_rate"] <= 1 and saved["safe_rate_ci"][0] <= saved["safe_rate"] <= saved["safe_rate_ci"][1]
     assert {"practical", "c_martingale", "delta", "valid"} <= set(saved["bound"])
     assert saved["config"]["env"]["real"]["name"] == "sde2d" and saved["timing"]["train_seconds"] > 0
@@ -61,6 +65,13 @@ def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
     stepper = state["trainer"]["modules"]["optimization_stepper"]
     assert stepper["iteration"] == 2 and "lie_weight" in stepper["barrier_loss"]
     assert stepper["policy_optimizer"]["state"], "the optimiser's moments are saved"
+
+
+def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_zero(tmp_path):
+    metrics = run_training(train_config("algo.model=known", "env=rocket", "plots=false"), tmp_path)
+    assert max(metrics["bound"]["delta"]) == 0.0 and "model" not in metrics["timing"]["phases"]
+    assert not metrics["model_diagnostics"], "no model/* values are logged without a model phase"
+    assert "model_loss" not in load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["modules"]["optimization_stepper"]
 
 
 def test_same_seed_gives_the_same_metrics_and_another_seed_does_not(tmp_path):
@@ -151,6 +162,8 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("+algo.bound.loss.lie_wieght=3", r"algo.bound.loss has unknown key\(s\) \['lie_wieght'\]"),
         ("algo.barrier.lie_wieght=3", "lie_wieght"),
         ("algo.loop.model_lr_decay=2", "model_lr_decay"),
+        ("algo.model=oracle", "algo.model='oracle' is unknown"),
+        ("algo.loop.model_data=most", "model_data='most' is unknown"),
         ("algo.bound.state_space_share=2", "algo.bound.state_space_share=2"),
     ],
 )
@@ -188,7 +201,7 @@ def test_cartpole_first_iteration_at_full_size_no_longer_diverges(tmp_path):
             "algo.bound.model_steps=0", "algo.bound.steps=5", "algo.bound.episodes=5", "plots=false", "progress=false", "logger=none",
         ])
     metrics = run_training(cfg, tmp_path)
-    assert metrics["real_env_steps"] == 64 * 100 and math.isfinite(metrics["return_mean"])
+    assert metrics["real_env_steps_detail"]["training"] == 64 * 100 and math.isfinite(metrics["return_mean"])
     # the system's task metrics (Cartpole.task_metrics), written by the app for every algorithm
     assert 0 <= metrics["cartpole_balance"]["balanced_share"] <= 1
 

@@ -16,6 +16,7 @@ from sbrl._validation import (
 )
 from sbrl.envs.safe_control_env import SafeControlEnv, safety_entries, safety_output_specs, seed_generator
 from sbrl.envs.safety_spec import SafetySpec
+from sbrl.envs.system import ControlSystem
 from sbrl.modules.neural_sde import SOLVERS, check_sde_interface, euler_maruyama, sdeint_step
 
 
@@ -134,6 +135,9 @@ class SDEModelEnv(ModelBasedEnvBase):
         """
         if seed is None:
             seed = int(torch.randint(2**62, (1,), generator=self.rng, device=self.device))
+        return self._like(safety_spec, seed)
+
+    def _like(self, safety_spec: SafetySpec, seed: int) -> "SDEModelEnv":
         return SDEModelEnv(
             self.sde, safety_spec, self.action_low, self.action_high, self.dt, self.horizon,
             batch_size=self.batch_size, device=self.device, seed=seed,
@@ -185,12 +189,22 @@ class SDEModelEnv(ModelBasedEnvBase):
             **safety_entries(self.safety_spec, next_state),
         }
 
+    def next_state(self, state: torch.Tensor, action: torch.Tensor, fused: bool = False) -> torch.Tensor:
+        """One control step of the model from ``state`` under the clipped ``action``, with this env's noise.
+
+        ``torchsde.sdeint`` over ``dt``; ``fused=True`` (what :meth:`imagine` uses) takes the written
+        out Euler–Maruyama step instead when the solver is Euler (the same numbers, less overhead).
+        """
+        z = self._draw_noise(state)
+        if fused and self.solver == "euler":
+            return euler_maruyama(self.sde, state, action, self.dt, z)
+        return sdeint_step(self.sde, state, action, self.dt, z, solver=self.solver)
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("observation")
         check_last_dim("observation", state, self.sde.state_dim)
         action = self._clip(tensordict.get("action"))
-        z = self._draw_noise(state)
-        next_state = sdeint_step(self.sde, state, action, self.dt, z, solver=self.solver)
+        next_state = self.next_state(state, action)
         done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {**self._outputs(state, action, next_state), "done": done, "terminated": done.clone()},
@@ -240,11 +254,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         states, actions = [], []
         for _ in range(horizon):
             action = self._clip(policy(TensorDict({"observation": state}, batch_size=batch)).get("action"))
-            z = self._draw_noise(state)
-            if self.solver == "euler":
-                next_state = euler_maruyama(self.sde, state, action, self.dt, z)
-            else:
-                next_state = sdeint_step(self.sde, state, action, self.dt, z, solver=self.solver)
+            next_state = self.next_state(state, action, fused=True)
             states.append(state)
             actions.append(action)
             state = next_state
@@ -258,3 +268,85 @@ class SDEModelEnv(ModelBasedEnvBase):
             device=self.device,
         )
         return out
+
+
+class SystemDynamics(nn.Module):
+    """A :class:`~sbrl.envs.ControlSystem` behind the SDE interface: ``drift`` its dynamics, ``diffusion`` its noise levels."""
+
+    def __init__(self, system: ControlSystem):
+        super().__init__()
+        self.system = system
+        self.state_dim, self.action_dim = system.state_dim, system.action_dim
+
+    def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.system.dynamics(state, self.system.clip_action(action))
+
+    def diffusion(self, state: torch.Tensor) -> torch.Tensor:
+        return self.system.noise_std.expand_as(state)
+
+
+class KnownModelEnv(SDEModelEnv):
+    """The model env whose transition is the real system's own step: the known-model mode of the method.
+
+    Everything of :class:`SDEModelEnv` (specs, reset, rollouts, :meth:`imagine`, the losses that read
+    it) with the system's exact step in place of a learned SDE: its integrator and substeps, its
+    noise (per substep or once per step, from this env's generator) and its post-step projection
+    (the quaternion renormalisation of the rigid bodies). :meth:`transition` is the noise-free step
+    with the system's per-step noise std (exact where the noise enters once per control step; the
+    one-step Gaussian approximation where it enters per substep, as on ``sde2d``). It is what a user
+    with a known model runs (certificate synthesis), and the ablation that separates the policy
+    optimiser from the world model: with it, Delta is 0.
+
+    Args:
+        system (ControlSystem): the physics.
+        safety_spec (SafetySpec, optional): the sets and reward; default the system's own.
+        batch_size, device, seed, process_noise: as :class:`SDEModelEnv`.
+
+    Example:
+        >>> from sbrl.envs import make
+        >>> from sbrl.control import reference_controller
+        >>> real = make("rocket")
+        >>> known = KnownModelEnv.from_env(real, seed=0)
+        >>> td = known.imagine(reference_controller(real), real.safety_spec.sample_initial(3))
+        >>> td["next", "observation"].shape, bool(torch.allclose(td["next", "observation"][..., 6:10].norm(dim=-1), torch.ones(3, 40)))
+        (torch.Size([3, 40, 13]), True)
+    """
+
+    def __init__(self, system: ControlSystem, safety_spec: SafetySpec | None = None, batch_size=None, device="cpu",
+                 seed: int | None = None, process_noise: bool = True):
+        if not isinstance(system, ControlSystem):
+            raise TypeError(f"system must be a ControlSystem, got {type(system).__name__}.")
+        super().__init__(
+            SystemDynamics(system), system.safety_spec if safety_spec is None else safety_spec, system.action_low,
+            system.action_high, system.dt, system.horizon, batch_size=batch_size, device=device, seed=seed,
+            substeps=system.substeps, process_noise=process_noise,
+        )
+
+    @classmethod
+    def from_env(cls, env: SafeControlEnv, **kwargs) -> "KnownModelEnv":
+        """The known model of a real env's system (its device and batch size unless given)."""
+        if not isinstance(env, SafeControlEnv):
+            raise TypeError(f"env must be a SafeControlEnv (see sbrl.envs.make), got {type(env).__name__}.")
+        kwargs.setdefault("device", env.device)
+        kwargs.setdefault("batch_size", env.batch_size)
+        return cls(env.system, **kwargs)
+
+    @property
+    def system(self) -> ControlSystem:
+        return self.sde.system
+
+    def _like(self, safety_spec: SafetySpec, seed: int) -> "KnownModelEnv":
+        return KnownModelEnv(self.system, safety_spec, batch_size=self.batch_size, device=self.device, seed=seed,
+                             process_noise=self.process_noise)
+
+    def next_state(self, state: torch.Tensor, action: torch.Tensor, fused: bool = False) -> torch.Tensor:
+        """The system's own step (integrator, substeps, noise, projection), noise from this env's generator."""
+        return self.system.step(state, action, generator=self.rng, noise=self.process_noise)
+
+    def transition(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The noise-free step and the system's per-step noise std (zero with the noise off)."""
+        check_last_dim("state", state, self.system.state_dim)
+        mean = self.system.step(state, self._clip(action), noise=False)
+        if not self.process_noise:
+            return mean, torch.zeros_like(mean)
+        return mean, self.system.step_noise_std.expand_as(mean)

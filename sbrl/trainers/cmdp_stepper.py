@@ -76,9 +76,10 @@ class CMDPStepper(OptimizationStepper):
         constraint (Constraint): signal, limit and form.
         sizes (PPOSizes): the update's sizes.
         seed (int): the run's seed (minibatch order of iteration ``k`` is seeded from ``(seed, k)``).
+        clock (PhaseClock, optional): sums the update's wall time.
     """
 
-    def __init__(self, loss, actor, critic, cost_critic, constraint: Constraint, sizes: PPOSizes | None = None, seed: int = 0):
+    def __init__(self, loss, actor, critic, cost_critic, constraint: Constraint, sizes: PPOSizes | None = None, seed: int = 0, clock=None):
         self.loss, self.actor, self.constraint = loss, actor, constraint
         self.sizes = sizes if sizes is not None else PPOSizes()
         self.seed = int(seed)
@@ -89,8 +90,13 @@ class CMDPStepper(OptimizationStepper):
         params = [p for p in loss.parameters() if p.requires_grad and p is not loss.multiplier.lam]
         self.optimizer = torch.optim.Adam(params, lr=s.lr)
         self.iteration = 0
+        self.clock = clock
 
     def step(self, trainer, batch: TensorDictBase) -> TensorDict:
+        """One update on the collected ``batch`` (its wall time summed as ``update`` on the clock, if any)."""
+        return self._update(batch) if self.clock is None else self.clock.timed("update", self._update, batch)
+
+    def _update(self, batch: TensorDictBase) -> TensorDict:
         s = self.sizes
         generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, SeedStream.MINIBATCH_ORDER))
         batch = batch.clone()

@@ -120,13 +120,15 @@ class SoftBarrierStepper(OptimizationStepper):
     buffers such as the lie weight and J_scale), the three optimisers and the iteration count.
 
     Args:
-        model_loss (SDEModelLoss): the model's likelihood.
+        model_loss (SDEModelLoss or None): the model's likelihood; ``None`` for a known model
+            (:class:`~sbrl.envs.KnownModelEnv`): no model phase.
         barrier_loss (BarrierLoss): the barrier's loss.
         policy_loss (SoftBarrierPolicyLoss): the policy's objective.
         replay_buffer (ReplayBuffer): the accumulated real transitions.
         sizes (PhaseSizes): the loop sizes.
         seed (int): the run's seed.
         explode_factor (float): divergence threshold of every phase (see ``DivergenceGuard``).
+        clock (PhaseClock, optional): sums each phase's wall time (``model``, ``barrier``, ``policy``).
 
     Example:
         >>> from torchrl.data import LazyTensorStorage
@@ -147,21 +149,23 @@ class SoftBarrierStepper(OptimizationStepper):
 
     def __init__(
         self,
-        model_loss: SDEModelLoss,
+        model_loss: SDEModelLoss | None,
         barrier_loss: BarrierLoss,
         policy_loss: SoftBarrierPolicyLoss,
         replay_buffer: ReplayBuffer,
         sizes: PhaseSizes | None = None,
         seed: int = 0,
         explode_factor: float = 1e3,
+        clock=None,
     ):
         for name, value, cls in (
-            ("model_loss", model_loss, SDEModelLoss),
+            ("model_loss", model_loss, (SDEModelLoss, type(None))),
             ("barrier_loss", barrier_loss, BarrierLoss),
             ("policy_loss", policy_loss, SoftBarrierPolicyLoss),
         ):
             if not isinstance(value, cls):
-                raise TypeError(f"{name} must be a {cls.__name__}, got {type(value).__name__}.")
+                expected = " or ".join(c.__name__ for c in cls) if isinstance(cls, tuple) else cls.__name__
+                raise TypeError(f"{name} must be a {expected}, got {type(value).__name__}.")
         self.model_loss, self.barrier_loss, self.policy_loss = model_loss, barrier_loss, policy_loss
         self.replay_buffer = replay_buffer
         self.sizes = sizes if sizes is not None else PhaseSizes()
@@ -169,11 +173,17 @@ class SoftBarrierStepper(OptimizationStepper):
         self.explode_factor = check_positive_float("explode_factor", explode_factor)
         self.model_env = barrier_loss.model_env
         s = self.sizes
-        self.model_optimizer = torch.optim.Adam(model_loss.sde.parameters(), lr=s.model_lr)
-        self.model_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.model_optimizer, gamma=s.model_lr_decay)
+        self.model_optimizer = self.model_scheduler = None
+        if model_loss is not None:
+            self.model_optimizer = torch.optim.Adam(model_loss.sde.parameters(), lr=s.model_lr)
+            self.model_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.model_optimizer, gamma=s.model_lr_decay)
         self.barrier_optimizer = torch.optim.Adam(barrier_loss.barrier.parameters(), lr=s.barrier_lr)
         self.policy_optimizer = torch.optim.Adam(policy_loss.policy.parameters(), lr=s.policy_lr)
         self.iteration = 0
+        self.clock = clock
+
+    def _timed(self, phase: str, fn, *args, **kwargs):
+        return fn(*args, **kwargs) if self.clock is None else self.clock.timed(phase, fn, *args, **kwargs)
 
     def _reseed(self) -> None:
         k = self.iteration
@@ -232,9 +242,11 @@ class SoftBarrierStepper(OptimizationStepper):
         """Run the three phases once; ``sub_batch`` (the newest real batch) is only scored, the phases read the replay buffer."""
         self._reseed()
         s = self.sizes
-        heldout = self.heldout_nll(sub_batch)
-        fit = self._fit_model()
-        metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std}
+        metrics = {}
+        if self.model_loss is not None:  # a known model (KnownModelEnv) has no model phase
+            heldout = self.heldout_nll(sub_batch)
+            fit = self._timed("model", self._fit_model)
+            metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std}
 
         policy = self.policy_loss.policy
         replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None
@@ -242,31 +254,24 @@ class SoftBarrierStepper(OptimizationStepper):
             self.model_env, policy, s.barrier_batch_size, s.state_space_share, s.imagined_episodes,
             replay_states=replayed, replay_share=s.replay_share,
         )
-        barrier = fit_barrier(
-            self.barrier_loss, sampler, s.barrier_steps, optimizer=self.barrier_optimizer, explode_factor=self.explode_factor
+        barrier = self._timed(
+            "barrier", fit_barrier, self.barrier_loss, sampler, s.barrier_steps, optimizer=self.barrier_optimizer, explode_factor=self.explode_factor
         )
         metrics.update({f"barrier/{k}": v for k, v in barrier.last.items()})
         metrics["barrier/loss"] = barrier.loss[-1]
 
-        policy_out = fit_policy(
-            self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip, self.explode_factor
+        policy_out = self._timed(
+            "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip, self.explode_factor
         )
         metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
         self.iteration += 1
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
 
+    _STATEFUL = ("model_loss", "barrier_loss", "policy_loss", "model_optimizer", "model_scheduler", "barrier_optimizer", "policy_optimizer")
+
     def state_dict(self) -> dict:
-        return {
-            "iteration": self.iteration,
-            "model_loss": self.model_loss.state_dict(),
-            "barrier_loss": self.barrier_loss.state_dict(),
-            "policy_loss": self.policy_loss.state_dict(),
-            "model_optimizer": self.model_optimizer.state_dict(),
-            "model_scheduler": self.model_scheduler.state_dict(),
-            "barrier_optimizer": self.barrier_optimizer.state_dict(),
-            "policy_optimizer": self.policy_optimizer.state_dict(),
-            "sizes": asdict(self.sizes),
-        }
+        state = {name: getattr(self, name).state_dict() for name in self._STATEFUL if getattr(self, name) is not None}
+        return dict(state, iteration=self.iteration, sizes=asdict(self.sizes))
 
     def load_state_dict(self, state_dict: dict) -> None:
         if state_dict["sizes"] != asdict(self.sizes):
@@ -275,5 +280,6 @@ class SoftBarrierStepper(OptimizationStepper):
                 "resume with the configuration it was written with, or start in a new directory."
             )
         self.iteration = int(state_dict["iteration"])
-        for name in ("model_loss", "barrier_loss", "policy_loss", "model_optimizer", "model_scheduler", "barrier_optimizer", "policy_optimizer"):
-            getattr(self, name).load_state_dict(state_dict[name])
+        for name in self._STATEFUL:
+            if getattr(self, name) is not None:
+                getattr(self, name).load_state_dict(state_dict[name])

@@ -14,6 +14,7 @@ from sbrl.objectives.focops import FOCOPSLoss
 from sbrl.objectives.ppo_lagrangian import PPOLagrangianLoss
 from sbrl.trainers.algorithms.common import TrainingRun, attach_common_hooks, make_collector, make_real_env, positive_int, stock_trainer
 from sbrl.trainers.cmdp_stepper import CMDPStepper, Constraint, PPOSizes
+from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.common import SeedStream, derived_seed
 
 LOSSES = {"ppo_lag": PPOLagrangianLoss, "focops": FOCOPSLoss}
@@ -57,15 +58,16 @@ class CMDPAlgorithm:
         constraint = Constraint(**algo.constraint)
         multiplier = LagrangeMultiplier(limit=constraint.limit, **algo.multiplier)
         loss = LOSSES[algo.name](actor, critic, cost_critic, multiplier, **algo.loss)
-        stepper = CMDPStepper(loss, actor, critic, cost_critic, constraint, PPOSizes(**algo.ppo), seed=cfg.seed)
+        clock = PhaseClock()
+        stepper = CMDPStepper(loss, actor, critic, cost_critic, constraint, PPOSizes(**algo.ppo), seed=cfg.seed, clock=clock)
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
         total_frames = frames_per_batch * algo.iterations
         collector = make_collector(cfg, real, actor, frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration)
         trainer = stock_trainer(cfg, collector, loss, stepper, total_frames, run_dir)
-        evaluation, selection, checkpoint = attach_common_hooks(
-            cfg, trainer, collector, real, actor, None, None, run_dir, extra, lambda: multiplier.value, eta_label="multiplier"
+        hooks = attach_common_hooks(
+            cfg, trainer, collector, real, actor, None, None, run_dir, extra, lambda: multiplier.value, eta_label="multiplier", clock=clock,
         )
         return TrainingRun(
-            trainer=trainer, real_env=real, policy=actor, evaluation=evaluation, selection=selection, checkpoint=checkpoint,
+            trainer=trainer, real_env=real, policy=actor, hooks=hooks,
             frames_per_batch=frames_per_batch, total_frames=total_frames,
         )

@@ -27,6 +27,7 @@ from torchrl.trainers import Trainer, TrainerHookBase, UpdateWeights
 
 from sbrl.evaluation import SafetyEvaluation, SafetyEvaluationHook
 from sbrl.plotting import plot_curves, plot_series, plot_trajectories, save_figure
+from sbrl.trainers.accounting import PhaseClock, TrainingSafetyHook
 from sbrl.trainers.checkpointing import CheckpointHook
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.selection import PolicySelection
@@ -116,25 +117,45 @@ def stock_trainer(cfg: DictConfig, collector, loss, stepper, total_frames: int, 
     )
 
 
+@dataclass
+class CommonHooks:
+    """The hooks every algorithm's trainer carries (see :func:`attach_common_hooks`)."""
+
+    evaluation: SafetyEvaluationHook
+    selection: PolicySelection
+    checkpoint: CheckpointHook
+    training_safety: TrainingSafetyHook
+    clock: PhaseClock
+
+
 def attach_common_hooks(
-    cfg, trainer, collector, real_env, policy, barrier, replay, run_dir: Path, extra, eta, eta_label: str = "eta", diagnostics=(),
-) -> tuple:
-    """Replay buffer (if any), weight sync, evaluation, the algorithm's ``diagnostics`` hooks, selection, progress and checkpoint hooks, in this order."""
+    cfg, trainer, collector, real_env, policy, barrier, replay, run_dir: Path, extra, eta, eta_label: str = "eta",
+    diagnostics=(), clock: PhaseClock | None = None,
+) -> CommonHooks:
+    """Phase clock, training safety, replay buffer (if any), weight sync, evaluation, the algorithm's ``diagnostics``
+    hooks, selection, progress and checkpoint hooks, in this order (the clock's end-of-iteration mark last)."""
+    clock = PhaseClock() if clock is None else clock
+    clock.register(trainer)
+    training_safety = TrainingSafetyHook()
+    training_safety.register(trainer)
     if replay is not None:
         replay.register(trainer)
     UpdateWeights(collector, 1).register(trainer)
     evaluation = SafetyEvaluationHook(
-        real_env, policy, interval=cfg.evaluation.every, episodes=cfg.evaluation.episodes, seed=derived_seed(cfg.seed, SeedStream.EVALUATION)
+        real_env, policy, interval=cfg.evaluation.every, episodes=cfg.evaluation.episodes,
+        seed=derived_seed(cfg.seed, SeedStream.EVALUATION), clock=clock,
     )
     evaluation.register(trainer)
     for hook in diagnostics:
+        hook.clock = clock
         hook.register(trainer)
     selection = PolicySelection(evaluation, policy, barrier if barrier is not None else torch.nn.Module(), cfg.selection.rule, cfg.selection.min_safe_rate)
     selection.register(trainer)
     ProgressDescription(evaluation, eta, eta_label).register(trainer)
     checkpoint = CheckpointHook(run_dir / cfg.checkpoint.file, cfg.checkpoint.every, extra=extra)
     checkpoint.register(trainer)
-    return evaluation, selection, checkpoint
+    clock.register_last(trainer)
+    return CommonHooks(evaluation, selection, checkpoint, training_safety, clock)
 
 
 def finite(value: float) -> float | None:
@@ -154,11 +175,21 @@ class TrainingRun:
     trainer: Trainer
     real_env: object
     policy: object
-    evaluation: SafetyEvaluationHook
-    selection: PolicySelection
-    checkpoint: CheckpointHook
+    hooks: CommonHooks
     frames_per_batch: int
     total_frames: int
+
+    @property
+    def evaluation(self) -> SafetyEvaluationHook:
+        return self.hooks.evaluation
+
+    @property
+    def selection(self) -> PolicySelection:
+        return self.hooks.selection
+
+    @property
+    def checkpoint(self) -> CheckpointHook:
+        return self.hooks.checkpoint
 
     curves = ("eval/safe_rate", "eval/return_mean")
 

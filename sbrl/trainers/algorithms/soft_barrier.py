@@ -11,7 +11,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from sbrl.configs import BarrierLossConfig
-from sbrl.envs import SDEModelEnv
+from sbrl.envs import KnownModelEnv, SDEModelEnv
 from sbrl.evaluation import ModelMismatchHook, SafetyEvaluation, practical_lower_bound
 from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
 from sbrl.objectives import SDEModelLoss
@@ -20,6 +20,7 @@ from sbrl.trainers.algorithms.common import (
     TrainingRun, attach_common_hooks, exploration_policy, finite, make_collector, make_real_env, positive_int, stock_trainer,
 )
 from sbrl.trainers.barrier_phase import imagined_states
+from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.replay import AccumulatingReplay
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
@@ -47,7 +48,7 @@ class SoftBarrierRun(TrainingRun):
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The practical bound of the selected policy (``algo.bound``), after a longer model fit on the run's real data."""
         bound_cfg = cfg.algo.bound
-        if bound_cfg.model_steps:
+        if bound_cfg.model_steps and self.model_loss is not None:
             # the loop's decayed learning rate leaves the model under-fitted where the last policies went
             torch.manual_seed(derived_seed(cfg.seed, SeedStream.FINAL_REFIT))
             self.trainer.optimization_stepper.fit_model(bound_cfg.model_steps, bound_cfg.model_batch_size, lr=bound_cfg.model_lr)
@@ -102,6 +103,8 @@ class SoftBarrierAlgorithm:
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
+        if algo.model not in ("learned", "known"):
+            raise ValueError(f"algo.model={algo.model!r} is unknown; choose learned (the neural SDE) or known (the system's own step).")
         if algo.expectation.rule not in ("quadrature", "monte_carlo"):
             raise ValueError(f"algo.expectation.rule={algo.expectation.rule!r} is unknown; choose quadrature or monte_carlo.")
         unknown = sorted(set(algo.bound.loss) - set(OmegaConf.structured(BarrierLossConfig)))
@@ -124,8 +127,13 @@ class SoftBarrierAlgorithm:
         real = make_real_env(cfg)
         device = real.device
         system = real.system
-        sde = NeuralSDE(system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip).to(device)
-        model_env = SDEModelEnv.from_env(real, sde, batch_size=None, device=device, seed=derived_seed(cfg.seed, SeedStream.MODEL_ENV))
+        model_seed = derived_seed(cfg.seed, SeedStream.MODEL_ENV)
+        if algo.model == "known":
+            model_env, model_loss = KnownModelEnv.from_env(real, batch_size=None, device=device, seed=model_seed), None
+        else:
+            sde = NeuralSDE(system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip).to(device)
+            model_env = SDEModelEnv.from_env(real, sde, batch_size=None, device=device, seed=model_seed)
+            model_loss = SDEModelLoss(sde, dt=model_env.dt)
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth).to(device)
         barrier = SoftBarrier.from_spec(
             real.safety_spec, pin_unsafe=net.barrier_pin_unsafe, hidden=net.barrier_hidden, depth=net.barrier_depth
@@ -137,20 +145,20 @@ class SoftBarrierAlgorithm:
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
         total_frames = frames_per_batch * cfg.env.iterations
         replay = AccumulatingReplay(total_frames, device=device)
-        model_loss = SDEModelLoss(sde, dt=model_env.dt)
-        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed)
+        clock = PhaseClock()
+        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock)
         collector = make_collector(
             cfg, real, exploration_policy(policy, real.action_spec, algo.exploration_std),
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
         )
         trainer = stock_trainer(cfg, collector, policy_loss, stepper, total_frames, run_dir)
         mismatch = ModelMismatchHook(real, model_env, policy, seed=derived_seed(cfg.seed, SeedStream.MODEL_MISMATCH))
-        evaluation, selection, checkpoint = attach_common_hooks(
+        hooks = attach_common_hooks(
             cfg, trainer, collector, real, policy, barrier, replay, run_dir, extra, lambda: last_logged(trainer, "barrier/eta_hat"),
-            diagnostics=[mismatch],
+            diagnostics=[mismatch] if model_loss is not None else [], clock=clock,
         )
         return SoftBarrierRun(
-            trainer=trainer, real_env=real, policy=policy, evaluation=evaluation, selection=selection, checkpoint=checkpoint,
+            trainer=trainer, real_env=real, policy=policy, hooks=hooks,
             frames_per_batch=frames_per_batch, total_frames=total_frames, barrier=barrier, model_env=model_env,
             model_loss=model_loss, replay=replay, barrier_loss_kwargs=dict(loss_kwargs(algo.barrier), expectation=expectation),
         )
