@@ -33,7 +33,7 @@ def user_dirs(tmp_path):
 def test_a_system_of_your_own_trains_through_the_app_under_the_joblib_launcher(user_dirs, tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     code, conf = user_dirs
-    env = dict(os.environ, PYTHONPATH=str(code))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(code), os.environ.get("PYTHONPATH")) if p))
     cmd = [sys.executable, "-m", "sbrl.train", "-m", f"hydra.searchpath=[file://{conf}]", "env=wall",
            f"hydra.sweep.dir={tmp_path / 'sweep'}", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1", *SMALL]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
