@@ -191,7 +191,7 @@ class TrainingRun:
     def checkpoint(self) -> CheckpointHook:
         return self.hooks.checkpoint
 
-    curves = ("eval/safe_rate", "eval/return_mean")
+    curves = ("eval/safe_rate", "eval/return_mean", "train/unsafe_episodes")
 
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The algorithm's metrics of the selected policy, beside s_e and J (none here)."""

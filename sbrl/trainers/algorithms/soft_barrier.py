@@ -42,8 +42,7 @@ class SoftBarrierRun(TrainingRun):
     replay: AccumulatingReplay = None
     barrier_loss_kwargs: dict = None
 
-    curves = ("eval/safe_rate", "eval/return_mean", "barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll",
-              "model/heldout_nll", "model/delta_*")
+    curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/delta_*")
 
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The practical bound of the selected policy (``algo.bound``), after a longer model fit on the run's real data."""
