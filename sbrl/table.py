@@ -72,8 +72,19 @@ def system_label(run: dict) -> str:
     return run["system"] + ("{" + ",".join(parts) + "}" if parts else "")
 
 
+def method_label(run: dict) -> str:
+    """The table's name of a run's method: its algorithm, marked when the soft barrier ran on the known model.
+
+    Example:
+        >>> method_label({"algo": "soft_barrier", "config": {"algo": {"model": "known"}}})
+        'soft_barrier[known model]'
+    """
+    known = run.get("config", {}).get("algo", {}).get("model") == "known"
+    return run["algo"] + ("[known model]" if known else "")
+
+
 def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {message}", file=sys.stderr)) -> dict:
-    """``{(algo, system label): cell}`` with mean/std per metric, seeds, mean real env steps and wall time.
+    """``{(method label, system label): cell}`` with mean/std per metric, seeds, mean real env steps and wall time.
 
     A seed counts once per cell: a second run of the same method, system and seed is left out with
     a warning naming both files (the first in path order is kept). Runs whose system shares a name
@@ -84,9 +95,9 @@ def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {messag
     for run in runs:
         label = system_label(run)
         labels[run["system"]].add(label)
-        cell = groups[(run["algo"], label)]
+        cell = groups[(method_label(run), label)]
         if run["seed"] in cell:
-            warn(f"{run['_path']} repeats seed {run['seed']} of {run['algo']} on {label} ({cell[run['seed']]['_path']}); it is left out.")
+            warn(f"{run['_path']} repeats seed {run['seed']} of {method_label(run)} on {label} ({cell[run['seed']]['_path']}); it is left out.")
             continue
         cell[run["seed"]] = run
     for name, variants in sorted(labels.items()):
@@ -163,8 +174,8 @@ def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
     systems = _order({system_label(r) for r in runs}, SYSTEM_ORDER)
     fig, axes = plt.subplots(1, len(systems), figsize=(4 * len(systems), 3.2), squeeze=False)
     for ax, system in zip(axes[0], systems):
-        for algo in _order({r["algo"] for r in runs if system_label(r) == system}, ALGO_ORDER):
-            curves = [r.get("evaluations", []) for r in runs if system_label(r) == system and r["algo"] == algo]
+        for algo in _order({method_label(r) for r in runs if system_label(r) == system}, ALGO_ORDER):
+            curves = [r.get("evaluations", []) for r in runs if system_label(r) == system and method_label(r) == algo]
             points = defaultdict(list)
             for curve in curves:
                 for e in curve:
