@@ -123,7 +123,7 @@ def real_step_accounting(cfg: DictConfig, run: TrainingRun) -> dict:
     horizon = int(run.real_env.horizon)
     training = int(run.trainer.collected_frames)
     per_evaluation = int(cfg.evaluation.episodes) * horizon
-    counted = cfg.selection.rule == "best"
+    counted = run.selection.rule == "best"
     evaluations = [
         dict(h, real_env_steps=(h["iteration"] + 1) * run.frames_per_batch + (k + 1) * per_evaluation * counted)
         for k, h in enumerate(run.selection.history)
@@ -155,7 +155,7 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     evaluation = summarize_rollout(real)
     metrics = {
         "system": cfg.env.real.name, "algo": cfg.algo.name, "seed": cfg.seed,
-        "selection": {"rule": cfg.selection.rule, "min_safe_rate": cfg.selection.min_safe_rate, "iteration": selected},
+        "selection": {"rule": run.selection.rule, "min_safe_rate": cfg.selection.min_safe_rate, "iteration": selected},
         "safe_rate": evaluation.safe_rate, "safe_rate_ci": [evaluation.ci_low, evaluation.ci_high],
         "return_mean": evaluation.return_mean, "return_std": evaluation.return_std,
         "evaluation_episodes": evaluation.episodes, "first_unsafe_steps": evaluation.first_unsafe_steps,

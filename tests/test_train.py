@@ -74,6 +74,18 @@ def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_ze
     assert "model_loss" not in load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["modules"]["optimization_stepper"]
 
 
+def test_the_reference_controller_runs_through_the_app_without_data(tmp_path):
+    def reference_config(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+            return compose("train", overrides=["algo=reference", "final.episodes=50", "progress=false", "plots=false", *overrides])
+
+    metrics = run_training(reference_config(), tmp_path)
+    assert metrics["real_env_steps"] == 0 and metrics["iterations"] == 0 and metrics["selection"]["rule"] == "last"
+    assert metrics["safe_rate"] == 1.0 and metrics["return_mean"] > -70  # the sde2d LQR of sbrl.control
+    with pytest.raises(ValueError, match="no controller for system"):
+        run_training(reference_config("env.real.system=sbrl.envs.SDE2D", "env.real.name=mine"), tmp_path / "own")
+
+
 def test_same_seed_gives_the_same_metrics_and_another_seed_does_not(tmp_path):
     a = run_training(train_config("seed=3"), tmp_path / "a")
     b = run_training(train_config("seed=3"), tmp_path / "b")

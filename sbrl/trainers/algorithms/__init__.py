@@ -6,8 +6,9 @@ section, before anything is built) and ``build(cfg, run_dir, done_frames, extra)
 
 from sbrl.trainers.algorithms.cmdp import CMDPAlgorithm
 from sbrl.trainers.algorithms.common import TrainingRun
+from sbrl.trainers.algorithms.reference import ReferenceAlgorithm
 from sbrl.trainers.algorithms.soft_barrier import SoftBarrierAlgorithm, SoftBarrierRun
 
-ALGORITHMS: dict = {"soft_barrier": SoftBarrierAlgorithm, "ppo_lag": CMDPAlgorithm, "focops": CMDPAlgorithm}
+ALGORITHMS: dict = {"soft_barrier": SoftBarrierAlgorithm, "ppo_lag": CMDPAlgorithm, "focops": CMDPAlgorithm, "reference": ReferenceAlgorithm}
 
-__all__ = ["ALGORITHMS", "CMDPAlgorithm", "SoftBarrierAlgorithm", "SoftBarrierRun", "TrainingRun"]
+__all__ = ["ALGORITHMS", "CMDPAlgorithm", "ReferenceAlgorithm", "SoftBarrierAlgorithm", "SoftBarrierRun", "TrainingRun"]

@@ -1,0 +1,4 @@
+- env=cartpole
+- algo=reference
+- seed=0
+- progress=false

@@ -1,0 +1,4 @@
+- env=quadrotor
+- algo=reference
+- seed=0
+- progress=false

@@ -1,0 +1,4 @@
+- env=rocket
+- algo=reference
+- seed=0
+- progress=false

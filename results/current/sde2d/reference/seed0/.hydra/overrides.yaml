@@ -1,0 +1,4 @@
+- env=sde2d
+- algo=reference
+- seed=0
+- progress=false
