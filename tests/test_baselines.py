@@ -192,3 +192,12 @@ def test_sbrl_table_merges_run_directories(tmp_path, capsys):
     assert (tmp_path / "eff.png").stat().st_size > 1000
     assert table_main([str(tmp_path / "nothing")]) == 2
     json.loads((tmp_path / "runs" / "focops0" / "metrics.json").read_text())["evaluations"]
+
+
+def test_unconstrained_ppo_keeps_its_multiplier_at_zero(tmp_path):
+    fixed = LagrangeMultiplier(limit=0.0, rule="fixed", initial=0.0)
+    assert fixed.update(5.0) == 0.0 and fixed.update(-5.0) == 0.0
+    metrics = run_training(baseline_config("algo=ppo", "algo.iterations=2"), tmp_path)
+    assert metrics["algo"] == "ppo" and metrics["config"]["algo"]["multiplier"]["rule"] == "fixed"
+    state = load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["modules"]["optimization_stepper"]
+    assert float(state["loss"]["multiplier.lam"]) == 0.0

@@ -7,7 +7,7 @@ from torch import nn
 
 from sbrl._validation import check_positive_float
 
-MULTIPLIER_RULES = ("adam", "pid", "gradient")
+MULTIPLIER_RULES = ("adam", "pid", "gradient", "fixed")
 
 
 class LagrangeMultiplier(nn.Module):
@@ -18,6 +18,7 @@ class LagrangeMultiplier(nn.Module):
     * ``"pid"`` (Stooke et al. 2020, as OmniSafe's ``PIDLagrangian``): with ``e = cost - limit``,
       ``I <- max(0, I + ki * e)``, ``lam = max(0, kp * e + I + kd * max(0, cost - previous cost))``.
     * ``"gradient"`` (FOCOPS's nu): ``lam <- clamp(lam + lr * (cost - limit), 0, max_value)``.
+    * ``"fixed"``: ``lam`` stays at ``initial`` (0 for unconstrained PPO, ``algo=ppo``).
 
     Every rule clamps at 0, and at ``max_value`` when one is given.
 
@@ -26,7 +27,7 @@ class LagrangeMultiplier(nn.Module):
 
     Args:
         limit (float): the constraint's limit.
-        rule (str): ``"adam"`` or ``"pid"``.
+        rule (str): ``"adam"``, ``"pid"``, ``"gradient"`` or ``"fixed"``.
         initial (float >= 0): the starting multiplier. Default 0.001.
         lr (float > 0): Adam's learning rate. Default 0.035.
         kp, ki, kd (float >= 0): PID gains. Defaults 0.1, 0.01, 0.01.
@@ -67,7 +68,9 @@ class LagrangeMultiplier(nn.Module):
         if cost != cost or cost in (float("inf"), float("-inf")):
             raise ValueError(f"the measured cost {cost!r} is not finite; the multiplier cannot be updated.")
         error = cost - float(self.limit)
-        if self.rule == "adam":
+        if self.rule == "fixed":
+            pass
+        elif self.rule == "adam":
             self.optimizer.zero_grad(set_to_none=True)
             (-self.lam * error).backward()
             self.optimizer.step()

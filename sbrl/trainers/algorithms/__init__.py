@@ -9,6 +9,6 @@ from sbrl.trainers.algorithms.common import TrainingRun
 from sbrl.trainers.algorithms.reference import ReferenceAlgorithm
 from sbrl.trainers.algorithms.soft_barrier import SoftBarrierAlgorithm, SoftBarrierRun
 
-ALGORITHMS: dict = {"soft_barrier": SoftBarrierAlgorithm, "ppo_lag": CMDPAlgorithm, "focops": CMDPAlgorithm, "reference": ReferenceAlgorithm}
+ALGORITHMS: dict = {"soft_barrier": SoftBarrierAlgorithm, "ppo_lag": CMDPAlgorithm, "focops": CMDPAlgorithm, "ppo": CMDPAlgorithm, "reference": ReferenceAlgorithm}
 
 __all__ = ["ALGORITHMS", "CMDPAlgorithm", "ReferenceAlgorithm", "SoftBarrierAlgorithm", "SoftBarrierRun", "TrainingRun"]

@@ -1,4 +1,4 @@
-"""``algo=ppo_lag`` and ``algo=focops``: the CMDP baselines on the same stock TorchRL trainer and hooks."""
+"""``algo=ppo_lag``, ``algo=focops`` and ``algo=ppo``: the CMDP baselines and unconstrained PPO on the same stock TorchRL trainer and hooks."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from sbrl.trainers.cmdp_stepper import CMDPStepper, Constraint, PPOSizes
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.common import SeedStream, derived_seed
 
-LOSSES = {"ppo_lag": PPOLagrangianLoss, "focops": FOCOPSLoss}
+LOSSES = {"ppo_lag": PPOLagrangianLoss, "focops": FOCOPSLoss, "ppo": PPOLagrangianLoss}  # ppo: the multiplier fixed at 0
 
 
 def check_kwargs(path: str, mapping, target) -> None:

@@ -1,0 +1,72 @@
+"""The evaluator's bounds against known answers: fixed linear sde2d policies whose safe probability Monte Carlo measures.
+
+    python benchmarks/bound_known_answers.py                  # 200,000 paths per policy, then the bounds
+    python benchmarks/bound_known_answers.py --paths 50000 --steps 2000
+
+For each policy u = -k1 s1 - k2 s2 (clipped to the action bounds): the true safe probability from
+--paths real runs (noise on, full horizon), then practical_lower_bound with the known model
+(KnownModelEnv: the system's own step, so Delta is 0), a fresh SoftBarrier.from_spec and
+sbrl-train's bound settings (pinned to 1 on Su, fixed lie weight 10, --steps retraining steps,
+200 imagined rollouts). It prints each bound with its validity against the truth (a bound above
+the truth is a false certificate), Ville's condition, the vacuous flags and the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from tensordict.nn import TensorDictModule
+
+from sbrl.control import LinearFeedback
+from sbrl.envs import KnownModelEnv, make
+from sbrl.evaluation import practical_lower_bound, rollout_policy
+from sbrl.modules import SoftBarrier
+
+POLICIES = {"near 0.999": (7.27, 8.25), "near 0.95": (6.5, 7.0), "unsafe": (8.58, 4.59)}
+
+
+def true_safe_probability(env, policy, paths: int, seed: int, chunk: int = 50_000) -> float:
+    safe = 0
+    for k, start in enumerate(range(0, paths, chunk)):
+        n = min(chunk, paths - start)
+        td = rollout_policy(env, policy, n, seed=seed + k)
+        safe += int((td.get(("next", "cost")).squeeze(-1).amax(-1) == 0).sum())
+    return safe / paths
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--paths", type=int, default=200_000)
+    parser.add_argument("--steps", type=int, default=1000)
+    args = parser.parse_args(argv)
+    print(f"torch {torch.__version__}, torch.get_num_threads() = {torch.get_num_threads()}, {args.paths} paths, {args.steps} retraining steps")
+    print("| policy | gains | true safe probability | practical | Ville | c-martingale | c | vacuous | seconds |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    env = make("sde2d")
+    system = env.system
+    for label, (k1, k2) in POLICIES.items():
+        policy = TensorDictModule(LinearFeedback([[k1, k2]], [0.0, 0.0], [0.0], system.action_low, system.action_high), ["observation"], ["action"])
+        truth = true_safe_probability(env, policy, args.paths, seed=100)
+        torch.manual_seed(0)
+        start = time.perf_counter()
+        bound = practical_lower_bound(
+            env, KnownModelEnv.from_env(env, batch_size=None, seed=0), policy, SoftBarrier.from_spec(env.safety_spec),
+            steps=args.steps, safe_rate=truth, pin_unsafe=True, loss_kwargs={"lie_weight": 10.0, "adaptive_lie_weight": False},
+        )
+        seconds = time.perf_counter() - start
+
+        def shown(name):
+            value = getattr(bound, name)
+            if value is None:
+                return "null"
+            return f"{value:.4f} ({'valid' if bound.valid[name] else 'FALSE'})"
+
+        vacuous = "; ".join(f"{k}: {v}" for k, v in bound.vacuous.items() if v) or "-"
+        print(f"| {label} | {k1}, {k2} | {truth:.5f} | {shown('practical')} | {shown('ville')} | {shown('c_martingale')} | "
+              f"{bound.c:.3g} | {vacuous} | {seconds:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
