@@ -158,7 +158,8 @@ def csv_text(cells: dict) -> str:
     for label, *_ in METRICS:
         header += [f"{label} mean", f"{label} std"]
     writer.writerow(header + ["unsafe_training mean", "real_env_steps", "train_seconds"])
-    for (algo, system) in sorted(cells, key=lambda k: (_order({k[0]}, ALGO_ORDER), k[1])):
+    algos, systems = _order({a for a, _ in cells}, ALGO_ORDER), _order({s for _, s in cells}, SYSTEM_ORDER)
+    for (algo, system) in sorted(cells, key=lambda k: (algos.index(k[0]), systems.index(k[1]))):
         c = cells[(algo, system)]
         row = [algo, system, len(c["seeds"])]
         for label, *_ in METRICS:

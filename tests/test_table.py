@@ -45,3 +45,13 @@ def test_no_plot_is_written_unless_asked(tmp_path, monkeypatch):
     assert not list(tmp_path.rglob("*.png"))
     assert table_main([str(tmp_path / "runs"), "--png", str(tmp_path / "eff.png")]) == 0
     assert (tmp_path / "eff.png").stat().st_size > 1000
+
+
+def test_the_csv_lists_methods_and_systems_in_the_table_order(tmp_path, capsys):
+    write_run(tmp_path / "r", algo="reference", system="cartpole")
+    write_run(tmp_path / "p", algo="ppo_lag", system="sde2d")
+    write_run(tmp_path / "s", algo="soft_barrier", system="rocket")
+    write_run(tmp_path / "t", algo="soft_barrier", system="sde2d")
+    assert table_main([str(tmp_path), "--csv", str(tmp_path / "t.csv")]) == 0
+    rows = [line.split(",")[:2] for line in (tmp_path / "t.csv").read_text().splitlines()[1:]]
+    assert rows == [["soft_barrier", "sde2d"], ["soft_barrier", "rocket"], ["ppo_lag", "sde2d"], ["reference", "cartpole"]]
