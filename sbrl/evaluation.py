@@ -33,6 +33,7 @@ from sbrl.envs.safe_control_env import SafeControlEnv
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.common import masked_max
 from sbrl.stats import clopper_pearson
+from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 
 
@@ -294,7 +295,7 @@ class PeriodicMeasurementHook(TrainerHookBase):
     def __init__(self, interval: int, seed: int, prefix: str, clock=None):
         self.interval = check_positive_int("interval", interval)
         self.seed, self.prefix, self.count = int(seed), prefix, 0
-        self.clock = clock  # a PhaseClock (sbrl.trainers.accounting) that sums the measurement time under ``phase``
+        self.clock = PhaseClock() if clock is None else clock  # sums the measurement time under ``phase``
 
     def measure(self, seed: int) -> dict:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -303,7 +304,7 @@ class PeriodicMeasurementHook(TrainerHookBase):
         out = None
         if self.count % self.interval == 0:
             seed = self.seed + self.count
-            out = self.measure(seed) if self.clock is None else self.clock.timed(self.phase, self.measure, seed)
+            out = self.clock.timed(self.phase, self.measure, seed)
         self.count += 1
         return out
 

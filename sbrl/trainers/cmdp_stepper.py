@@ -12,6 +12,7 @@ from torchrl.trainers import OptimizationStepper
 from sbrl._validation import check_fraction, check_positive_float, check_positive_int
 from sbrl.objectives.common import total_loss
 from sbrl.objectives.focops import FOCOPSLoss
+from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.common import DivergenceGuard, SeedStream, derived_seed, guarded_step
 
 COST_SIGNALS = ("cost", "unsafe_margin")
@@ -76,7 +77,7 @@ class CMDPStepper(OptimizationStepper):
         constraint (Constraint): signal, limit and form.
         sizes (PPOSizes): the update's sizes.
         seed (int): the run's seed (minibatch order of iteration ``k`` is seeded from ``(seed, k)``).
-        clock (PhaseClock, optional): sums the update's wall time.
+        clock (PhaseClock, optional): sums the update's wall time; default a clock of its own.
     """
 
     def __init__(self, loss, actor, critic, cost_critic, constraint: Constraint, sizes: PPOSizes | None = None, seed: int = 0, clock=None):
@@ -90,11 +91,11 @@ class CMDPStepper(OptimizationStepper):
         params = [p for p in loss.parameters() if p.requires_grad and p is not loss.multiplier.lam]
         self.optimizer = torch.optim.Adam(params, lr=s.lr)
         self.iteration = 0
-        self.clock = clock
+        self.clock = PhaseClock() if clock is None else clock
 
     def step(self, trainer, batch: TensorDictBase) -> TensorDict:
-        """One update on the collected ``batch`` (its wall time summed as ``update`` on the clock, if any)."""
-        return self._update(batch) if self.clock is None else self.clock.timed("update", self._update, batch)
+        """One update on the collected ``batch`` (its wall time summed as ``update`` on the clock)."""
+        return self.clock.timed("update", self._update, batch)
 
     def _update(self, batch: TensorDictBase) -> TensorDict:
         s = self.sizes

@@ -14,6 +14,7 @@ from sbrl.envs.sets import Box
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
+from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
@@ -83,11 +84,9 @@ class PhaseSizes:
         check_fraction("model_lr_decay", self.model_lr_decay)
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
             raise ValueError(f"model_region_margin={self.model_region_margin!r} is invalid: expected a number >= 0.")
-        for name in ("model_data", "model_normalization"):
-            value = getattr(self, name)
-            if value not in ("state_space", "all" if name == "model_data" else "data"):
-                choices = ("state_space", "all") if name == "model_data" else ("state_space", "data")
-                raise ValueError(f"{name}={value!r} is unknown; choose one of {choices}.")
+        for name, choices in (("model_data", ("state_space", "all")), ("model_normalization", ("state_space", "data"))):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name}={getattr(self, name)!r} is unknown; choose one of {choices}.")
         check_fraction("state_space_share", self.state_space_share, low_open=False)
         check_fraction("replay_share", self.replay_share, low_open=False)
         if self.state_space_share + self.replay_share > 1:
@@ -107,8 +106,8 @@ class SoftBarrierStepper(OptimizationStepper):
     1. scores the newest real batch under the current model (``model/heldout_nll``: data the model
        has not been fitted on yet), then fits the model for ``model_steps`` likelihood steps on the
        accumulated replay buffer (:func:`~sbrl.trainers.model_phase.fit_model`; only the model
-       moves; the learning rate restarts each iteration and transitions leaving S are dropped, as
-       ``sizes`` says);
+       moves; the learning rate restarts each iteration and transitions leaving the model's region
+       are dropped, as ``sizes`` says);
     2. trains the barrier for ``barrier_steps`` steps on imagined, replayed and S-sampled states
        (:func:`~sbrl.trainers.barrier_phase.fit_barrier`; model and policy frozen by the loss);
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
@@ -128,7 +127,7 @@ class SoftBarrierStepper(OptimizationStepper):
         sizes (PhaseSizes): the loop sizes.
         seed (int): the run's seed.
         explode_factor (float): divergence threshold of every phase (see ``DivergenceGuard``).
-        clock (PhaseClock, optional): sums each phase's wall time (``model``, ``barrier``, ``policy``).
+        clock (PhaseClock, optional): sums each phase's wall time (``model``, ``barrier``, ``policy``); default a clock of its own.
 
     Example:
         >>> from torchrl.data import LazyTensorStorage
@@ -180,10 +179,7 @@ class SoftBarrierStepper(OptimizationStepper):
         self.barrier_optimizer = torch.optim.Adam(barrier_loss.barrier.parameters(), lr=s.barrier_lr)
         self.policy_optimizer = torch.optim.Adam(policy_loss.policy.parameters(), lr=s.policy_lr)
         self.iteration = 0
-        self.clock = clock
-
-    def _timed(self, phase: str, fn, *args, **kwargs):
-        return fn(*args, **kwargs) if self.clock is None else self.clock.timed(phase, fn, *args, **kwargs)
+        self.clock = PhaseClock() if clock is None else clock
 
     def _reseed(self) -> None:
         k = self.iteration
@@ -245,7 +241,7 @@ class SoftBarrierStepper(OptimizationStepper):
         metrics = {}
         if self.model_loss is not None:  # a known model (KnownModelEnv) has no model phase
             heldout = self.heldout_nll(sub_batch)
-            fit = self._timed("model", self._fit_model)
+            fit = self.clock.timed("model", self._fit_model)
             metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std}
 
         policy = self.policy_loss.policy
@@ -254,13 +250,13 @@ class SoftBarrierStepper(OptimizationStepper):
             self.model_env, policy, s.barrier_batch_size, s.state_space_share, s.imagined_episodes,
             replay_states=replayed, replay_share=s.replay_share,
         )
-        barrier = self._timed(
+        barrier = self.clock.timed(
             "barrier", fit_barrier, self.barrier_loss, sampler, s.barrier_steps, optimizer=self.barrier_optimizer, explode_factor=self.explode_factor
         )
         metrics.update({f"barrier/{k}": v for k, v in barrier.last.items()})
         metrics["barrier/loss"] = barrier.loss[-1]
 
-        policy_out = self._timed(
+        policy_out = self.clock.timed(
             "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip, self.explode_factor
         )
         metrics.update({f"policy/{k}": v for k, v in policy_out.items()})

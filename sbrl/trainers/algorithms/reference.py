@@ -21,7 +21,7 @@ class ReferenceAlgorithm:
 
     @staticmethod
     def iterations(cfg: DictConfig) -> tuple[str, int]:
-        return "algo.iterations", 1  # no iteration runs; 1 keeps the evaluation schedule valid
+        return "the reference run's iterations", 1  # none runs; 1 keeps the evaluation schedule valid
 
     @staticmethod
     def check(cfg: DictConfig) -> None:
