@@ -149,7 +149,7 @@ def signature_config(target, name: str, exclude: tuple[str, ...] = (), base=Loss
 
 SDEModelLossConfig = signature_config(SDEModelLoss, "SDEModelLossConfig")
 BarrierLossConfig = signature_config(BarrierLoss, "BarrierLossConfig", exclude=("expectation", "seed"))
-SoftBarrierPolicyLossConfig = signature_config(SoftBarrierPolicyLoss, "SoftBarrierPolicyLossConfig", exclude=("expectation",))
+SoftBarrierPolicyLossConfig = signature_config(SoftBarrierPolicyLoss, "SoftBarrierPolicyLossConfig", exclude=("expectation", "value_network"))
 GaussianExpectationConfig = signature_config(GaussianExpectation, "GaussianExpectationConfig", exclude=("generator",), base=object, partial=False)
 
 
@@ -167,6 +167,8 @@ class SoftBarrierNetworks:
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier
     policy_hidden: int = 64
     policy_depth: int = 2
+    value_hidden: int = 64          # the value of the bootstrapped policy phase (algo.loop.policy_bootstrap)
+    value_depth: int = 2
 
 
 @dataclass

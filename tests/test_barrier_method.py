@@ -117,6 +117,22 @@ def test_barrier_loss_moves_only_the_barrier():
     assert _grads(barrier) and not _grads(sde) and not _grads(policy)
 
 
+def test_log_initial_term_pulls_a_saturated_barrier_back_from_one():
+    """B = 1 everywhere is a trivial supermartingale; only the log S0 term still has a gradient out of it."""
+    real, sde, model, policy, barrier = _pieces()
+    with torch.no_grad():
+        barrier.module.mlp[-1].bias.fill_(12.0)   # sigmoid(12) = 0.999994
+    visited = TensorDict({"observation": real.safety_spec.sample_state_space(64)}, [64])
+    norms = {}
+    for rule in ("linear", "log"):
+        barrier.zero_grad()
+        BarrierLoss(barrier, model, policy, initial_loss=rule, seed=0)(visited)["loss_initial"].backward()
+        norms[rule] = float(barrier.module.mlp[-1].bias.grad.abs().sum())
+    assert norms["linear"] < 1e-4 < 0.5 < norms["log"]
+    with pytest.raises(ValueError, match="initial_loss"):
+        BarrierLoss(barrier, model, policy, initial_loss="square")
+
+
 def test_policy_loss_moves_only_the_policy_and_restores_flags():
     real, sde, model, policy, barrier = _pieces()
     sde.drift_skip.weight.requires_grad_(False)   # a user's own freeze must survive the loss

@@ -17,10 +17,13 @@ from sbrl.objectives.common import KeyedInputs, masked_max, masked_mean, superma
 
 
 UNSAFE_LOSSES = ("linear", "log")
+INITIAL_LOSSES = ("linear", "log")
 
 
 class BarrierLoss(KeyedInputs, LossModule):
     """``w0 mean B(S0) + wu mean(-log B(Su)) + wl mean relu(E[B(s') | s] - B(s) + margin)``.
+
+    (``initial_loss="log"`` puts ``mean -log(1 - B(S0))`` in place of the first term.)
 
     The conditional expectation is that of the model env's Gaussian step under the policy's action
     (:class:`~sbrl.modules.GaussianExpectation`, quadrature by default), over the visited states
@@ -61,6 +64,11 @@ class BarrierLoss(KeyedInputs, LossModule):
             ``1 - B``. The log term keeps a gradient where B is small; with the linear term and a
             high lie weight the sigmoid saturates and B collapses to 0 on S0 and Su alike (an
             invalid bound on the closed-form 1-D test).
+        initial_loss (str): ``"linear"`` (default): ``B`` on S0, the paper's term; ``"log"``:
+            ``-log(1 - B)`` (the softplus of the barrier's logit), which equals B where B is small
+            but keeps its gradient where the sigmoid saturates at 1: with the linear term a barrier
+            pushed to B = 1 everywhere by a heavy lie weight (a trivial supermartingale) has no
+            gradient back, which ended rocket runs with eta = 1 from their second iteration.
         expectation (GaussianExpectation, optional): the rule; default quadrature.
         seed (int, optional): seed of the S0 / Su sampler.
 
@@ -116,6 +124,7 @@ class BarrierLoss(KeyedInputs, LossModule):
         num_initial: int = 256,
         num_unsafe: int = 256,
         unsafe_loss: str = "log",
+        initial_loss: str = "linear",
         expectation: GaussianExpectation | None = None,
         seed: int | None = None,
     ):
@@ -141,6 +150,9 @@ class BarrierLoss(KeyedInputs, LossModule):
         if unsafe_loss not in UNSAFE_LOSSES:
             raise ValueError(f"unsafe_loss={unsafe_loss!r} is not supported; choose one of {UNSAFE_LOSSES}.")
         self.unsafe_loss = unsafe_loss
+        if initial_loss not in INITIAL_LOSSES:
+            raise ValueError(f"initial_loss={initial_loss!r} is not supported; choose one of {INITIAL_LOSSES}.")
+        self.initial_loss = initial_loss
         self.expectation = expectation if expectation is not None else GaussianExpectation()
         self.generator = torch.Generator(device=model_env.device)
         seed_generator(self.generator, seed)
@@ -158,7 +170,8 @@ class BarrierLoss(KeyedInputs, LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         barrier = self.barrier
         visited = self.get_states(tensordict, "observation", barrier.state_dim)
-        b_initial = barrier.value(self._samples(tensordict, "initial_observation"))
+        initial = self._samples(tensordict, "initial_observation")
+        b_initial = barrier.value(initial)
         b_unsafe = barrier.value(self._samples(tensordict, "unsafe_observation"))
         # The policy's action and the model's step are constants here: only the barrier learns.
         increase, stderr, outside = supermartingale_increase(
@@ -171,7 +184,7 @@ class BarrierLoss(KeyedInputs, LossModule):
             self.lie_weight.mul_(self.lie_weight_growth).clamp_(max=self.lie_weight_max)
         return TensorDict(
             {
-                "loss_initial": self.initial_weight * b_initial.mean(),
+                "loss_initial": self.initial_weight * self._initial_term(b_initial, initial),
                 "loss_unsafe": self.unsafe_weight * self._unsafe_term(b_unsafe),
                 "loss_lie": weight * masked_mean(torch.relu(increase + self.lie_margin).squeeze(-1), outside),
                 "eta_hat": b_initial.detach().max(),
@@ -183,6 +196,11 @@ class BarrierLoss(KeyedInputs, LossModule):
             },
             batch_size=[],
         )
+
+    def _initial_term(self, b_initial: torch.Tensor, initial: torch.Tensor) -> torch.Tensor:
+        if self.initial_loss == "linear":
+            return b_initial.mean()
+        return torch.nn.functional.softplus(self.barrier.logit(initial)).mean()
 
     def _unsafe_term(self, b_unsafe: torch.Tensor) -> torch.Tensor:
         if self.unsafe_loss == "linear":

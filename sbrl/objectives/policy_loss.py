@@ -13,6 +13,7 @@ from sbrl._validation import check_fraction, check_positive_float, check_positiv
 from sbrl.modules.barrier import SoftBarrier
 from sbrl.modules.expectation import GaussianExpectation
 from sbrl.objectives.common import KeyedInputs, frozen, masked_max, masked_mean, supermartingale_increase
+from sbrl.objectives.value_loss import lambda_returns
 
 
 def smooth_max(values: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -42,8 +43,15 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
     receives gradients.
 
     * ``J_hat``: the mean discounted imagined return with the known reward; ``J_scale`` a fixed
-      normaliser (``return_scale``; by default the horizon times the mean |r| at the first batch of
-      start states under the mid action, fixed then and kept in a buffer so checkpoints carry it).
+      normaliser (``return_scale``; by default the effective horizon (``horizon``, or at most
+      ``1 / (1 - gamma)`` with a value network) times the mean |r| at the first batch of start
+      states under the mid action, fixed then and kept in a buffer so checkpoints carry it).
+      With a ``value_network`` the return is bootstrapped: ``J_hat`` is the mean over the rollout's
+      steps of the discounted TD(lambda) returns (:func:`~sbrl.objectives.value_loss.lambda_returns`,
+      the actor objective of Dreamer), with the value frozen and its gradient reaching the policy
+      through the imagined states; a short ``horizon`` then replaces a full-horizon rollout, and the
+      start states may be any states (replayed or imagined), not only S0. The value is trained
+      apart, by :class:`~sbrl.objectives.ImaginedValueLoss`.
     * ``eta_traj``: a :func:`smooth_max` of B over the imagined states (start states included),
       matching the paper's practical bound ``1 - max B``; the detached ``eta_traj`` entry is the
       true maximum. ``eta_penalty="square"`` (default) penalises ``eta_traj^2``;
@@ -72,6 +80,10 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         temperature (float > 0): of the smooth maximum. Default 50.
         eta_penalty (str): ``"square"`` or ``"log"`` (see above).
         expectation (GaussianExpectation, optional): default quadrature.
+        value_network (ValueOperator, optional): a critic ``observation -> state_value`` that
+            bootstraps the return after ``horizon`` steps (needs gamma < 1); ``None`` (default): the
+            plain discounted sum over the rollout.
+        lmbda (float in [0, 1]): TD(lambda) mixing of the bootstrapped return. Default 0.95.
 
     Example:
         >>> from sbrl.envs import SDEModelEnv, make
@@ -115,6 +127,8 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         temperature: float = 50.0,
         eta_penalty: str = "square",
         expectation: GaussianExpectation | None = None,
+        value_network=None,
+        lmbda: float = 0.95,
     ):
         super().__init__()
         self._set_in_keys()
@@ -136,6 +150,19 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         self.eta_penalty = eta_penalty
         self.expectation = expectation if expectation is not None else GaussianExpectation()
         self.register_buffer("discount", self.gamma ** torch.arange(self.horizon, dtype=torch.float32))
+        self.lmbda = check_fraction("lmbda", lmbda, low_open=False)
+        if value_network is not None:
+            if not callable(getattr(value_network, "module", None)):
+                raise TypeError(f"value_network must be a TorchRL ValueOperator (with a .module), got {type(value_network).__name__}.")
+            if self.gamma >= 1:
+                raise ValueError("gamma=1 is invalid with a value_network: expected gamma < 1 (e.g. 0.97), since imagined rollouts carry no time-to-go.")
+        self.value_network = value_network
+
+    def effective_horizon(self) -> float:
+        """The steps the return sums over: ``horizon``, or with a value network ``min(model horizon, 1 / (1 - gamma))``."""
+        if self.value_network is None:
+            return float(self.horizon)
+        return min(float(self.model_env.horizon), 1.0 / (1.0 - self.gamma))
 
 
     @torch.no_grad()
@@ -143,7 +170,14 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         env = self.model_env
         mid = ((env.action_low + env.action_high) / 2).expand(*start.shape[:-1], -1)
         typical = env.safety_spec.reward(start, mid).abs().mean()
-        self.return_scale.fill_(float(typical.clamp_min(1e-6)) * self.horizon)
+        self.return_scale.fill_(float(typical.clamp_min(1e-6)) * self.effective_horizon())
+
+    def _return(self, rewards: torch.Tensor, next_states: torch.Tensor) -> torch.Tensor:
+        discount = self.discount.to(rewards)
+        if self.value_network is None:
+            return (rewards * discount).sum(-1).mean()
+        returns = lambda_returns(self.value_network.module, rewards, next_states, self.gamma, self.lmbda).squeeze(-1)
+        return (returns * discount).sum(-1).mean() / discount.sum()
 
     def _eta_term(self, b: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         if self.eta_penalty == "square":
@@ -154,10 +188,11 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         start = self.get_states(tensordict, "observation", self.barrier.state_dim)
         if not bool(torch.isfinite(self.return_scale)):
             self._fix_return_scale(start)
-        with frozen(self.model_env.sde, self.barrier):
+        held = (self.model_env.sde, self.barrier) + (() if self.value_network is None else (self.value_network,))
+        with frozen(*held):
             traj = self.model_env.imagine(self.policy, start, self.horizon)
             rewards = traj.get(("next", "reward")).squeeze(-1)                      # (N, T)
-            discounted = (rewards * self.discount.to(rewards)).sum(-1).mean()
+            discounted = self._return(rewards, traj.get(("next", "observation")))
             states = torch.cat((start.unsqueeze(1), traj.get(("next", "observation"))), 1)  # (N, T+1, d)
             b = self.barrier.value(states)
             increase, _, outside = supermartingale_increase(

@@ -37,14 +37,19 @@ def visited_state_sampler(
     refresh: int = 50,
     replay_states: torch.Tensor | None = None,
     replay_share: float = 0.0,
+    uniform_from: str = "state_space",
 ) -> Callable[[int], torch.Tensor]:
-    """A function ``step -> (batch_size, d)`` of visited states for barrier training.
+    """A function ``step -> (batch_size, d)`` of visited states for barrier training (or policy start states).
 
     A share ``state_space_share`` is drawn uniformly from S (so the barrier is trained where the real
-    system may go), a share ``replay_share`` from ``replay_states`` (real states from the replay
+    system may go; from S0 with ``uniform_from="initial"``, as the start states of the bootstrapped
+    policy phase), a share ``replay_share`` from ``replay_states`` (real states from the replay
     buffer, ``(n, d)``); the rest from a pool of imagined states of ``policy`` rebuilt every
     ``refresh`` steps from ``episodes`` rollouts.
     """
+    if uniform_from not in ("state_space", "initial"):
+        raise ValueError(f"uniform_from={uniform_from!r} is unknown; choose state_space (S) or initial (S0).")
+    draw = model_env.safety_spec.sample_state_space if uniform_from == "state_space" else model_env.safety_spec.sample_initial
     batch_size = check_positive_int("batch_size", batch_size)
     share = check_fraction("state_space_share", state_space_share, low_open=False)
     replay_share = check_fraction("replay_share", replay_share, low_open=False)
@@ -60,7 +65,7 @@ def visited_state_sampler(
     def sample(step: int) -> torch.Tensor:
         if step % refresh == 0 or not pool:
             pool[:] = [imagined_states(model_env, policy, episodes)]
-        parts = [model_env.safety_spec.sample_state_space(n_space, model_env.rng)] if n_space else []
+        parts = [draw(n_space, model_env.rng)] if n_space else []
         if n_replay:
             index = torch.randint(replay_states.shape[0], (n_replay,), generator=model_env.rng, device=replay_states.device)
             parts.append(replay_states[index])

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDict
 
 from sbrl._validation import check_positive_float, check_positive_int
 from sbrl.objectives.common import total_loss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
+from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.common import DivergenceGuard, guarded_step
 
 
@@ -18,14 +21,22 @@ def fit_policy(
     batch_size: int,
     grad_clip: float = 10.0,
     explode_factor: float = 1e3,
+    start_states: Callable[[int], torch.Tensor] | None = None,
+    value_loss: ImaginedValueLoss | None = None,
+    value_optimizer: torch.optim.Optimizer | None = None,
 ) -> dict:
-    """Take ``steps`` guarded steps of ``loss`` on ``batch_size`` start states drawn from S0 each step.
+    """Take ``steps`` guarded steps of ``loss`` on ``batch_size`` start states each step.
 
-    The start states come from the model env's S0 with its generator (``loss.model_env.rng``); the
-    loss rolls the policy out through the model from them, with the model and the barrier frozen.
-    Each step clips the policy's gradient norm at ``grad_clip`` and raises
+    The start states come from ``start_states(step)`` (a ``(batch_size, d)`` sampler such as
+    :func:`~sbrl.trainers.barrier_phase.visited_state_sampler`), by default from the model env's S0
+    with its generator (``loss.model_env.rng``); the loss rolls the policy out through the model from
+    them, with the model and the barrier frozen. With a ``value_loss`` (the bootstrapped phase: the
+    policy loss has its ``value_network``), each policy step is followed by one step of the value
+    on a fresh imagined rollout of the updated policy from the same start states (no gradient to the
+    policy). Each step clips the policy's gradient norm at ``grad_clip`` and raises
     :class:`~sbrl.trainers.common.TrainingDivergedError` before applying a non-finite or exploding
-    loss. Returns the last step's diagnostics (every entry of the loss's output) and ``loss``.
+    loss. Returns the last step's diagnostics (every entry of the loss's output, and of the value
+    loss's prefixed ``value/``) and ``loss``.
 
     Example:
         >>> from sbrl.envs import SDEModelEnv, make
@@ -41,12 +52,29 @@ def fit_policy(
     steps = check_positive_int("steps", steps)
     batch_size = check_positive_int("batch_size", batch_size)
     grad_clip = check_positive_float("grad_clip", grad_clip)
+    if (value_loss is None) != (loss.value_network is None) or (value_loss is None) != (value_optimizer is None):
+        raise ValueError(
+            "the bootstrapped policy phase needs all three of the policy loss's value_network, a value_loss and a "
+            "value_optimizer (or none of them for the plain one); got "
+            f"value_network={'set' if loss.value_network is not None else None}, value_loss={type(value_loss).__name__}, "
+            f"value_optimizer={type(value_optimizer).__name__}."
+        )
+    if value_loss is not None and value_loss.value_network is not loss.value_network:
+        raise ValueError("value_loss trains another network than the policy loss's value_network; pass the same ValueOperator to both.")
     guard = DivergenceGuard("policy loss", "lower policy_lr or the policy loss weights", explode_factor)
+    value_guard = DivergenceGuard("value loss", "lower value_lr", explode_factor)
     spec, rng = loss.model_env.safety_spec, loss.model_env.rng
+    value_out = {}
     for step in range(steps):
-        start = spec.sample_initial(batch_size, rng)
-        out = loss(TensorDict({loss.tensor_keys.observation: start}, batch_size=[batch_size]))
+        start = spec.sample_initial(batch_size, rng) if start_states is None else start_states(step)
+        out = loss(TensorDict({loss.tensor_keys.observation: start}, batch_size=[start.shape[0]]))
         value = guarded_step(optimizer, total_loss(out), guard, step, clip=(loss.policy.parameters(), grad_clip))
+        if value_loss is not None:
+            with torch.no_grad():
+                traj = loss.model_env.imagine(loss.policy, start, loss.horizon)
+            value_out = value_loss(traj)
+            guarded_step(value_optimizer, total_loss(value_out), value_guard, step)
     result = {k: float(out[k].detach()) for k in out.keys()}
+    result.update({f"value/{k}": float(v.detach()) for k, v in value_out.items()})
     result["loss"] = value
     return result

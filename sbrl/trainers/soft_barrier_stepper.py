@@ -14,6 +14,7 @@ from sbrl.envs.sets import Box
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
+from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
@@ -55,6 +56,16 @@ class PhaseSizes:
         policy_batch_size: imagined rollouts (start states from S0) per policy step.
         policy_lr: Adam learning rate of the policy.
         policy_grad_clip: largest gradient norm of a policy step.
+        policy_bootstrap: ``False`` (default): each policy step rolls out ``algo.policy.horizon``
+            steps (the full horizon by default) from S0 and sums the rewards. ``True``: the
+            bootstrapped phase: short rollouts of ``algo.policy.horizon`` steps whose return is
+            completed by a learned value (TD(lambda), ``algo.policy.lmbda``, ``gamma < 1``), trained
+            by :class:`~sbrl.objectives.ImaginedValueLoss` after every policy step; the start states
+            mix S0, replayed real states and imagined states (the two shares below).
+        policy_initial_share: share of the policy's start states drawn from S0 (1 without bootstrap).
+        policy_replay_share: share drawn from the real states in the replay buffer; the rest are
+            imagined states of the current policy (rollouts from S0 through the model).
+        value_lr: Adam learning rate of the value (bootstrapped phase only).
     """
 
     model_steps: int = 200
@@ -75,11 +86,15 @@ class PhaseSizes:
     policy_batch_size: int = 64
     policy_lr: float = 3e-3
     policy_grad_clip: float = 10.0
+    policy_bootstrap: bool = False
+    policy_initial_share: float = 1.0
+    policy_replay_share: float = 0.0
+    value_lr: float = 1e-3
 
     def __post_init__(self):
         for name in ("model_steps", "model_batch_size", "barrier_steps", "barrier_batch_size", "imagined_episodes", "policy_steps", "policy_batch_size"):
             check_positive_int(name, getattr(self, name))
-        for name in ("model_lr", "barrier_lr", "policy_lr", "policy_grad_clip"):
+        for name in ("model_lr", "barrier_lr", "policy_lr", "policy_grad_clip", "value_lr"):
             check_positive_float(name, getattr(self, name))
         check_fraction("model_lr_decay", self.model_lr_decay)
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
@@ -87,12 +102,14 @@ class PhaseSizes:
         for name, choices in (("model_data", ("state_space", "all")), ("model_normalization", ("state_space", "data"))):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name}={getattr(self, name)!r} is unknown; choose one of {choices}.")
-        check_fraction("state_space_share", self.state_space_share, low_open=False)
-        check_fraction("replay_share", self.replay_share, low_open=False)
-        if self.state_space_share + self.replay_share > 1:
+        for first, second, rest in (("state_space_share", "replay_share", "barrier's states"), ("policy_initial_share", "policy_replay_share", "policy's start states")):
+            total = check_fraction(first, getattr(self, first), low_open=False) + check_fraction(second, getattr(self, second), low_open=False)
+            if total > 1:
+                raise ValueError(f"{first} + {second} = {total} is invalid: expected at most 1 (the rest of the {rest} are imagined).")
+        if not self.policy_bootstrap and (self.policy_initial_share != 1 or self.policy_replay_share != 0):
             raise ValueError(
-                f"state_space_share + replay_share = {self.state_space_share + self.replay_share} is invalid: "
-                "expected at most 1 (the rest of the barrier's states are imagined)."
+                f"policy_initial_share={self.policy_initial_share}, policy_replay_share={self.policy_replay_share} need "
+                "policy_bootstrap=true: without a value the policy's return is J only from S0 (shares 1 and 0)."
             )
 
 
@@ -111,7 +128,8 @@ class SoftBarrierStepper(OptimizationStepper):
     2. trains the barrier for ``barrier_steps`` steps on imagined, replayed and S-sampled states
        (:func:`~sbrl.trainers.barrier_phase.fit_barrier`; model and policy frozen by the loss);
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
-       (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen),
+       (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen), and with
+       ``sizes.policy_bootstrap`` the value after each of them (``value_loss``),
 
     and returns the phases' last diagnostics, which the trainer logs. The random streams of
     iteration ``k`` are re-seeded from ``(seed, k)`` first, so a run resumed from a checkpoint draws
@@ -122,12 +140,14 @@ class SoftBarrierStepper(OptimizationStepper):
         model_loss (SDEModelLoss or None): the model's likelihood; ``None`` for a known model
             (:class:`~sbrl.envs.KnownModelEnv`): no model phase.
         barrier_loss (BarrierLoss): the barrier's loss.
-        policy_loss (SoftBarrierPolicyLoss): the policy's objective.
+        policy_loss (SoftBarrierPolicyLoss): the policy's objective (with its ``value_network``
+            exactly when ``sizes.policy_bootstrap``).
         replay_buffer (ReplayBuffer): the accumulated real transitions.
         sizes (PhaseSizes): the loop sizes.
         seed (int): the run's seed.
         explode_factor (float): divergence threshold of every phase (see ``DivergenceGuard``).
         clock (PhaseClock, optional): sums each phase's wall time (``model``, ``barrier``, ``policy``); default a clock of its own.
+        value_loss (ImaginedValueLoss, optional): the value's loss, exactly when ``sizes.policy_bootstrap``.
 
     Example:
         >>> from torchrl.data import LazyTensorStorage
@@ -156,6 +176,7 @@ class SoftBarrierStepper(OptimizationStepper):
         seed: int = 0,
         explode_factor: float = 1e3,
         clock=None,
+        value_loss: ImaginedValueLoss | None = None,
     ):
         for name, value, cls in (
             ("model_loss", model_loss, (SDEModelLoss, type(None))),
@@ -178,6 +199,13 @@ class SoftBarrierStepper(OptimizationStepper):
             self.model_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.model_optimizer, gamma=s.model_lr_decay)
         self.barrier_optimizer = torch.optim.Adam(barrier_loss.barrier.parameters(), lr=s.barrier_lr)
         self.policy_optimizer = torch.optim.Adam(policy_loss.policy.parameters(), lr=s.policy_lr)
+        if s.policy_bootstrap != (value_loss is not None) or s.policy_bootstrap != (policy_loss.value_network is not None):
+            raise ValueError(
+                f"policy_bootstrap={s.policy_bootstrap} needs a value_loss and the policy loss's value_network exactly when true; "
+                f"got value_loss={type(value_loss).__name__}, value_network={type(policy_loss.value_network).__name__}."
+            )
+        self.value_loss = value_loss
+        self.value_optimizer = None if value_loss is None else torch.optim.Adam(value_loss.value_network.parameters(), lr=s.value_lr)
         self.iteration = 0
         self.clock = PhaseClock() if clock is None else clock
 
@@ -256,14 +284,25 @@ class SoftBarrierStepper(OptimizationStepper):
         metrics.update({f"barrier/{k}": v for k, v in barrier.last.items()})
         metrics["barrier/loss"] = barrier.loss[-1]
 
+        starts = None
+        if s.policy_bootstrap:
+            replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.policy_replay_share else None
+            starts = visited_state_sampler(
+                self.model_env, policy, s.policy_batch_size, s.policy_initial_share, s.imagined_episodes,
+                replay_states=replayed, replay_share=s.policy_replay_share, uniform_from="initial",
+            )
         policy_out = self.clock.timed(
-            "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip, self.explode_factor
+            "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip,
+            self.explode_factor, starts, self.value_loss, self.value_optimizer,
         )
         metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
         self.iteration += 1
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
 
-    _STATEFUL = ("model_loss", "barrier_loss", "policy_loss", "model_optimizer", "model_scheduler", "barrier_optimizer", "policy_optimizer")
+    _STATEFUL = (
+        "model_loss", "barrier_loss", "policy_loss", "model_optimizer", "model_scheduler", "barrier_optimizer", "policy_optimizer",
+        "value_loss", "value_optimizer",
+    )
 
     def state_dict(self) -> dict:
         state = {name: getattr(self, name).state_dict() for name in self._STATEFUL if getattr(self, name) is not None}

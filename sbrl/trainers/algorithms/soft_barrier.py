@@ -13,8 +13,8 @@ from omegaconf import DictConfig, OmegaConf
 from sbrl.configs import BarrierLossConfig
 from sbrl.envs import KnownModelEnv, SDEModelEnv
 from sbrl.evaluation import ModelMismatchHook, SafetyEvaluation, practical_lower_bound
-from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier
-from sbrl.objectives import SDEModelLoss
+from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier, make_value_network
+from sbrl.objectives import ImaginedValueLoss, SDEModelLoss
 from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
 from sbrl.trainers.algorithms.common import (
     TrainingRun, attach_common_hooks, exploration_policy, finite, make_collector, make_real_env, positive_int, stock_trainer,
@@ -96,7 +96,12 @@ class SoftBarrierAlgorithm:
     @staticmethod
     def check(cfg: DictConfig) -> None:
         algo = cfg.algo
-        PhaseSizes(**algo.loop)
+        sizes = PhaseSizes(**algo.loop)
+        if sizes.policy_bootstrap and not algo.policy.gamma < 1:
+            raise ValueError(
+                f"algo.policy.gamma={algo.policy.gamma!r} is invalid with algo.loop.policy_bootstrap=true: expected gamma < 1 "
+                "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
+            )
         for key, value in algo.networks.items():
             if key not in ("barrier_pin_unsafe", "model_input_clip"):
                 positive_int(f"algo.networks.{key}", value)
@@ -139,13 +144,15 @@ class SoftBarrierAlgorithm:
         ).to(device)
         expectation = instantiate(algo.expectation)
         barrier_loss = instantiate(algo.barrier)(barrier, model_env, policy, expectation=expectation, seed=derived_seed(cfg.seed, SeedStream.BARRIER_LOSS))
-        policy_loss = instantiate(algo.policy)(policy, barrier, model_env, expectation=expectation)
         sizes = PhaseSizes(**algo.loop)
+        value = make_value_network(model_env, net.value_hidden, net.value_depth).to(device) if sizes.policy_bootstrap else None
+        policy_loss = instantiate(algo.policy)(policy, barrier, model_env, expectation=expectation, value_network=value)
+        value_loss = None if value is None else ImaginedValueLoss(value, gamma=policy_loss.gamma, lmbda=policy_loss.lmbda)
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
         total_frames = frames_per_batch * cfg.env.iterations
         replay = AccumulatingReplay(total_frames, device=device)
         clock = PhaseClock()
-        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock)
+        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss)
         collector = make_collector(
             cfg, real, exploration_policy(policy, real.action_spec, algo.exploration_std),
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
