@@ -180,6 +180,11 @@ class BoundConfig:
     rest imagined), pinned to 1 on the enlarged Su with ``pin_unsafe`` (lam_u = 1), with the
     :class:`~sbrl.objectives.BarrierLoss` settings of ``algo.barrier`` updated by ``loss``; the
     maximum is taken over ``episodes`` imagined rollouts.
+
+    Beside it, on the trained barrier and the plain Su: the data-only bound
+    (:func:`~sbrl.certificates.data_only_bound`) from ``heldout_episodes`` fresh real runs of the
+    selected policy (0: not computed), and on 2-D state spaces the grid check
+    (:func:`~sbrl.certificates.grid_check`) on ``grid_per_side``^2 points (0: not run).
     """
 
     model_steps: int = 1000
@@ -191,6 +196,8 @@ class BoundConfig:
     state_space_share: float = 0.25
     pin_unsafe: bool = True
     loss: dict = field(default_factory=lambda: {"lie_weight": 10.0, "adaptive_lie_weight": False})
+    heldout_episodes: int = 200
+    grid_per_side: int = 201
 
 
 @dataclass

@@ -206,6 +206,17 @@ def format_summary(metrics: dict) -> str:
             ("c-martingale bound", f"{100 * b['c_martingale']:.1f}%  {flag('c_martingale')}  (c={b['c']:.2g})"),
             ("Delta", ", ".join(f"{d:.3f}" for d in b["delta"])),
         ]
+    if "data_only_bound" in metrics:
+        d = metrics["data_only_bound"]
+        valid = "valid" if d["bound"] <= metrics["safe_rate"] else "INVALID (above s_e)"
+        rows.append(("data-only bound", f"{100 * d['bound']:.1f}%  {valid}{', vacuous: ' + d['vacuous'] if d['vacuous'] else ''}  "
+                     f"(eps={d['model_error']['epsilon']:.2g} from {d['model_error']['transitions']:,} held-out real transitions; no simulator)"))
+    if "grid_check" in metrics:
+        g = metrics["grid_check"]
+        verdict = "holds" if g["holds"]["supermartingale"] else "FAILS"
+        rows.append(("grid check (all of S)", f"supermartingale {verdict}: certified c={g['c_certified']:.2g} per step (grid max "
+                     f"{g['increase_max_grid']:.2g}); eta<={g['eta_certified']:.3g}, lam_u>={g['lam_u_certified']:.3g}; "
+                     f"c-martingale bound on all of S {100 * g['c_martingale_certified']:.1f}% (of the model)"))
     if "cartpole_balance" in metrics:
         c = metrics["cartpole_balance"]
         rows.append(("pole, last 10 steps", f"mean |theta| {c['last10_abs_theta_mean']:.3f}, balanced (<0.1) in {100 * c['balanced_share']:.0f}%"))

@@ -12,7 +12,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from sbrl.configs import BarrierLossConfig
 from sbrl.envs import KnownModelEnv, SDEModelEnv
-from sbrl.evaluation import ModelMismatchHook, SafetyEvaluation, practical_lower_bound
+from sbrl.certificates import data_only_bound, grid_check
+from sbrl.evaluation import ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
 from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier, make_value_network
 from sbrl.objectives import ImaginedValueLoss, SDEModelLoss
 from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
@@ -57,13 +58,33 @@ class SoftBarrierRun(TrainingRun):
             loss_kwargs=dict(self.barrier_loss_kwargs, **bound_cfg.loss), pin_unsafe=bound_cfg.pin_unsafe,
             state_space_share=bound_cfg.state_space_share,
         )
+        certificates = self.certificates(cfg, bound)
         history = log_history(self.trainer)
         diagnostics = {k: [finite(v) for v in vs] for k, vs in history.items() if k.startswith("model/")}
         return {
             "bound": {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()},
             "practical_bound": bound.practical,
+            **certificates,
             "model_diagnostics": diagnostics,  # per iteration: the fitted and held-out NLL, Delta under the current policy
         }
+
+    def certificates(self, cfg: DictConfig, bound) -> dict:
+        """The data-only bound and (2-D systems) the grid check of the trained barrier on the plain Su (``algo.bound``)."""
+        out, bound_cfg = {}, cfg.algo.bound
+        expectation = self.barrier_loss_kwargs.get("expectation")
+        if bound_cfg.heldout_episodes:
+            runs = rollout_policy(self.real_env, self.policy, bound_cfg.heldout_episodes, derived_seed(cfg.seed, SeedStream.HELDOUT_RUNS))
+            data_only = data_only_bound(self.model_env, self.policy, self.barrier, runs, episodes=bound_cfg.episodes,
+                                        seed=derived_seed(cfg.seed, SeedStream.BOUND), expectation=expectation)
+            out["data_only_bound"] = dict(
+                {k: (finite(v) if isinstance(v, float) else v) for k, v in data_only.as_dict().items()},
+                real_env_steps=int(bound_cfg.heldout_episodes) * int(self.real_env.horizon),  # reported, like the final evaluation
+            )
+        if bound_cfg.grid_per_side and self.real_env.system.state_dim == 2:
+            eta, lam_u = (out["data_only_bound"]["eta"], out["data_only_bound"]["lam_u"]) if "data_only_bound" in out else (None, None)
+            check = grid_check(self.model_env, self.policy, self.barrier, bound_cfg.grid_per_side, expectation, eta=eta, lam_u=lam_u)
+            out["grid_check"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in check.as_dict().items()}
+        return out
 
     @torch.no_grad()
     def imagined_states(self) -> torch.Tensor:
@@ -119,8 +140,10 @@ class SoftBarrierAlgorithm:
             )
         for path in ("algo.bound.steps", "algo.bound.episodes", "algo.bound.batch_size"):
             positive_int(path, OmegaConf.select(cfg, path))
-        if not isinstance(algo.bound.model_steps, int) or algo.bound.model_steps < 0:
-            raise ValueError(f"algo.bound.model_steps={algo.bound.model_steps!r} is invalid: expected an integer >= 0 (0: no final refit).")
+        for key, zero in (("model_steps", "no final refit"), ("heldout_episodes", "no data-only bound"), ("grid_per_side", "no grid check")):
+            value = algo.bound[key]
+            if not isinstance(value, int) or value < 0 or (key == "grid_per_side" and value == 1):
+                raise ValueError(f"algo.bound.{key}={value!r} is invalid: expected an integer >= 0 (0: {zero}){' other than 1' if key == 'grid_per_side' else ''}.")
         if not 0 <= algo.bound.state_space_share <= 1:
             raise ValueError(f"algo.bound.state_space_share={algo.bound.state_space_share!r} is invalid: expected a number in [0, 1].")
 
