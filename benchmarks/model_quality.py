@@ -2,6 +2,7 @@
 
     python benchmarks/model_quality.py                    # every system, both data pipelines
     python benchmarks/model_quality.py --systems cartpole --steps 2000
+    python benchmarks/model_quality.py --pipelines data_near_s --members 1 5   # one SDE against an ensemble of 5
 
 Per system: the real data the soft barrier uses today (sde2d 38,400 transitions, cartpole 64,000,
 rocket 20,480, quadrotor 40,960), collected by the reference controller (sbrl.control) plus the
@@ -15,6 +16,9 @@ for --steps Adam steps (batch 512, lr 1e-3 decaying by 0.999 a step), once per p
   the raw state clamped to the box and the normalised one at 6 std;
 * ``data_near_s``: the same with S's box enlarged by one half-width on every side (twice its size
   about its centre; the default of sbrl-train).
+
+With ``--members`` above 1 the model is a NeuralSDEEnsemble of that size (bootstrapped members,
+their Gaussians combined as one for the NLL, a member per trajectory in the Delta rollouts).
 
 It prints the one-step NLL gap to the true transition density on held-out data of the same
 controller (per noisy coordinate, nats), Delta (noise-free paired rollouts of the controller over
@@ -34,7 +38,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from sbrl.control import reference_controller
 from sbrl.envs import Box, SDEModelEnv, make
 from sbrl.evaluation import model_mismatch
-from sbrl.modules import NeuralSDE
+from sbrl.modules import NeuralSDE, NeuralSDEEnsemble
 from sbrl.objectives import SDEModelLoss
 from sbrl.stats import gaussian_nll
 from sbrl.trainers.algorithms.common import exploration_policy
@@ -43,14 +47,15 @@ from sbrl.trainers.model_phase import collect_transitions, fit_model, model_regi
 BUDGET = {"sde2d": 38_400, "cartpole": 64_000, "rocket": 20_480, "quadrotor": 40_960}
 
 
-def fit(name: str, train, pipeline: str, steps: int):
+def fit(name: str, train, pipeline: str, steps: int, members: int = 1):
     env = make(name)
     system, spec = env.system, env.safety_spec
     torch.manual_seed(0)
     box = pipeline == "state_space"
     inside = pipeline in ("state_space", "data_in_s", "data_near_s")
     region = model_region(spec, 1.0 if pipeline == "data_near_s" else 0.0)
-    sde = NeuralSDE(system.state_dim, system.action_dim, input_clip=1.0 if box else 6.0)
+    kind = dict(members=members) if members > 1 else {}
+    sde = (NeuralSDEEnsemble if members > 1 else NeuralSDE)(system.state_dim, system.action_dim, input_clip=1.0 if box else 6.0, **kind)
     buffer = ReplayBuffer(storage=LazyTensorStorage(train.shape[0]))
     buffer.extend(train)
     optimizer = torch.optim.Adam(sde.parameters(), lr=1e-3)
@@ -69,10 +74,11 @@ def main(argv=None):
     parser.add_argument("--systems", nargs="+", default=list(BUDGET))
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--pipelines", nargs="+", default=["data", "state_space", "data_in_s", "data_near_s"])
+    parser.add_argument("--members", nargs="+", type=int, default=[1], help="ensemble sizes to fit (1: one NeuralSDE)")
     args = parser.parse_args(argv)
     print(f"torch {torch.__version__}, torch.get_num_threads() = {torch.get_num_threads()}, {args.steps} steps per fit")
-    print("| system | pipeline | transitions | NLL gap per noisy coordinate (nats) | Delta on Su's coordinates | norm | fit s |")
-    print("|---|---|---|---|---|---|---|")
+    print("| system | pipeline | members | transitions | NLL gap per noisy coordinate (nats) | Delta on Su's coordinates | norm | fit s |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in args.systems:
         probe = make(name)
         system = probe.system
@@ -88,13 +94,14 @@ def main(argv=None):
         inside = system.safety_spec.state_space.contains(test["observation"]) & system.safety_spec.state_space.contains(test["next", "observation"])
         s, a, s2 = test["observation"][inside], system.clip_action(test["action"][inside]), test["next", "observation"][inside]
         for pipeline in args.pipelines:
-            sde, seconds = fit(name, train, pipeline, args.steps)
-            with torch.no_grad():
-                gap = gaussian_nll(s2, *sde.transition(s, a, system.dt))[:, noisy].mean(0) - system.transition_nll(s, a, s2).mean(0)
-            model = SDEModelEnv.from_env(make(name), sde, batch_size=None, seed=0)
-            delta = model_mismatch(make(name), model, controller, episodes=100, seed=2)[dims]
-            print(f"| {name} | {pipeline} | {train.shape[0]:,} | {[round(x, 3) for x in gap.tolist()]} | "
-                  f"{[round(x, 3) for x in delta.tolist()]} | {float(delta.norm()):.3f} | {seconds:.0f} |", flush=True)
+            for members in args.members:
+                sde, seconds = fit(name, train, pipeline, args.steps, members)
+                model = SDEModelEnv.from_env(make(name), sde, batch_size=None, seed=0)
+                with torch.no_grad():
+                    gap = gaussian_nll(s2, *model.transition(s, a))[:, noisy].mean(0) - system.transition_nll(s, a, s2).mean(0)
+                delta = model_mismatch(make(name), model, controller, episodes=100, seed=2)[dims]
+                print(f"| {name} | {pipeline} | {members} | {train.shape[0]:,} | {[round(x, 3) for x in gap.tolist()]} | "
+                      f"{[round(x, 3) for x in delta.tolist()]} | {float(delta.norm()):.3f} | {seconds:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

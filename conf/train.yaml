@@ -18,14 +18,16 @@ plots: true                 # trajectories.png, barrier.png, curves.png in the r
 logger:                     # fields of TorchRL's CSVLoggerConfig / TensorboardLoggerConfig / WandbLoggerConfig
   exp_name: ${env.real.name}_${algo.name}_seed${seed}   # log_dir is set to <run dir>/logs
 
-# ---- evaluation during training (only to select the reported policy) ----
+# ---- evaluation during training (monitoring; it selects the reported policy with selection.rule=best) ----
 evaluation:
   every: 1                  # evaluate every E outer iterations
   episodes: 500             # real trajectories per evaluation
 
 # ---- the reported policy ----
 selection:
-  rule: best                # last | best (highest J among evaluations with s_e >= min_safe_rate)
+  rule: imagined            # imagined (highest imagined J among iterations whose imagined s_e >= min_safe_rate: no real
+                            # episode; methods without a model fall back to last) | best (the same over the real
+                            # evaluations above, whose episodes then count as real steps) | last
   min_safe_rate: 0.999
 
 # ---- final measurement, on fresh evaluation seeds after the selection ----

@@ -162,6 +162,7 @@ class SoftBarrierNetworks:
     # the model's normalised state is clamped here: standard deviations of its first data with
     # algo.loop.model_normalization=data, half-widths of S with state_space
     model_input_clip: float = 6.0
+    model_members: int = 1          # > 1: a NeuralSDEEnsemble of that many members (algo.loop.model_member_sampling, model_pessimistic)
     barrier_hidden: int = 64
     barrier_depth: int = 3
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier

@@ -325,7 +325,8 @@ class SafetyEvaluationHook(PeriodicMeasurementHook):
     Registered at ``"post_steps_log"`` (like TorchRL's ``LogValidationReward``): every ``interval``-th
     call it evaluates the policy on ``episodes`` fresh real trajectories and returns
     ``{prefix}/safe_rate``, ``{prefix}/safe_rate_ci_low``, ``{prefix}/return_mean`` and
-    ``{prefix}/return_std``, which the trainer logs. The last evaluation is kept in ``last``.
+    ``{prefix}/return_std``, which the trainer logs. The last evaluation is kept in ``last``, all
+    of them in ``history`` (carried by its ``state_dict``).
 
     TorchRL's ``Trainer`` sends a logged value to its logger only once ``log_interval`` frames have
     passed since the key was last written (10,000 by default): with smaller batches most of this
@@ -351,15 +352,68 @@ class SafetyEvaluationHook(PeriodicMeasurementHook):
         self.policy = policy
         self.episodes = check_positive_int("episodes", episodes)
         self.last: SafetyEvaluation | None = None
+        self.history: list[dict] = []  # every evaluation: the call (iteration) it was made at, s_e and J
 
     def measure(self, seed: int) -> dict:
         self.last = evaluate_policy(self.env, self.policy, self.episodes, seed=seed)
+        self.history.append({"iteration": self.count, "safe_rate": float(self.last.safe_rate), "return_mean": float(self.last.return_mean)})
         return {
             f"{self.prefix}/safe_rate": self.last.safe_rate,
             f"{self.prefix}/safe_rate_ci_low": self.last.ci_low,
             f"{self.prefix}/return_mean": self.last.return_mean,
             f"{self.prefix}/return_std": self.last.return_std,
         }
+
+    def state_dict(self) -> dict:
+        return dict(super().state_dict(), history=[dict(h) for h in self.history])
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        super().load_state_dict(state_dict)
+        self.history = [dict(h) for h in state_dict.get("history", [])]
+
+
+class ImaginedEvaluationHook(PeriodicMeasurementHook):
+    """s_e and J of the policy measured in the model: :func:`summarize_rollout` of imagined rollouts, as a trainer hook.
+
+    Registered at ``"post_steps_log"``; every ``interval``-th call it rolls the policy out (deterministic
+    mode, no gradients) from ``episodes`` S0 samples for the full horizon through the model env, with
+    the model's noise drawn from the hook's seed, and returns ``{prefix}/safe_rate`` (the share of
+    imagined runs that never enter Su) and ``{prefix}/return_mean``. It uses no real episode: it is
+    what the ``imagined`` selection rule compares (:class:`~sbrl.trainers.selection.PolicySelection`).
+
+    Args:
+        model_env (SDEModelEnv): the model.
+        policy: the policy.
+        interval (int): measure every ``interval`` calls. Default 1.
+        episodes (int): imagined runs per measurement. Default 500.
+        seed (int): seed of the start states and the model's noise; each measurement adds its call count.
+        prefix (str): log-name prefix. Default ``"imagined"``.
+
+    Example:
+        >>> from sbrl.control import reference_controller
+        >>> from sbrl.envs import KnownModelEnv, make
+        >>> hook = ImaginedEvaluationHook(KnownModelEnv.from_env(make("sde2d")), reference_controller(make("sde2d")), episodes=200)
+        >>> out = hook()
+        >>> out["imagined/safe_rate"], hook.last.episodes
+        (1.0, 200)
+    """
+
+    default_name = "imagined_evaluation"
+
+    def __init__(self, model_env, policy, interval: int = 1, episodes: int = 500, seed: int = 0, prefix: str = "imagined", clock=None):
+        super().__init__(interval, seed, prefix, clock)
+        self.model_env, self.policy = model_env, policy
+        self.episodes = check_positive_int("episodes", episodes)
+        self.last: SafetyEvaluation | None = None
+
+    @torch.no_grad()
+    def measure(self, seed: int) -> dict:
+        model = self.model_env.with_safety_spec(self.model_env.safety_spec, seed=seed)
+        start = model.safety_spec.sample_initial(self.episodes, model.rng)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            runs = model.imagine(self.policy, start, model.horizon)
+        self.last = summarize_rollout(runs)
+        return {f"{self.prefix}/safe_rate": self.last.safe_rate, f"{self.prefix}/return_mean": self.last.return_mean}
 
 
 class ModelMismatchHook(PeriodicMeasurementHook):

@@ -3,11 +3,14 @@
     sbrl-table multirun/train/2026-12-15_10-00-00 results/train      # any number of directories
     sbrl-table results/train --csv table.csv --png sample_efficiency.png   # also the CSV and the plot
 
-Rows: s_e, 1 - eta (the soft barrier's practical bound), J and the real episodes that entered Su
-while the method learned; columns: the systems; one line per method with mean (std) over seeds,
+Rows: s_e, 1 - eta (the soft barrier's practical bound, which needs a simulator), the data-only
+bound, J and the real episodes that entered Su while the method learned; s_e and J at equal
+real-step budgets (1x, 5x and 20x the soft barrier's real steps on that system: the last
+training-time evaluation within the budget) and the real steps to the first training-time
+evaluation with s_e >= 99.9%; columns: the systems; one line per method with mean (std) over seeds,
 the number of seeds, the real env steps (training and the evaluations that chose the policy) and
-the training wall
-time per cell (a seed counts once per cell; runs of a system under other overrides are kept apart).
+the training wall time per cell (a seed counts once per cell; runs of a system under other
+overrides are kept apart).
 Printed as Markdown and as CSV; ``--png`` saves s_e against real env steps per method (the
 training-time evaluations: sample efficiency).
 """
@@ -25,7 +28,35 @@ from pathlib import Path
 
 SYSTEM_ORDER = ("sde2d", "cartpole", "rocket", "quadrotor")
 ALGO_ORDER = ("soft_barrier", "soft_barrier[known model]", "ppo_lag", "focops", "ppo", "reference")
-METRICS = (("s_e", "safe_rate", 100.0, "%"), ("1 - eta", "practical_bound", 100.0, "%"), ("J", "return_mean", 1.0, ""))
+METRICS = (
+    ("s_e", "safe_rate", 100.0, "%"), ("1 - eta", "practical_bound", 100.0, "%"), ("data-only bound", "data_only", 100.0, "%"),
+    ("J", "return_mean", 1.0, ""),
+)
+BUDGETS = (1, 5, 20)            # multiples of the soft barrier's real steps on a system
+FIRST_SAFE = 0.999              # the s_e of "real steps to the first s_e >= 99.9%"
+
+
+def at_budget(run: dict, budget: float) -> dict | None:
+    """The last training-time evaluation of ``run`` whose real-step count is within ``budget`` (``None`` if none is).
+
+    Example:
+        >>> run = {"evaluations": [{"real_env_steps": 10, "safe_rate": 0.5}, {"real_env_steps": 20, "safe_rate": 1.0}]}
+        >>> at_budget(run, 15)["safe_rate"], at_budget(run, 5)
+        (0.5, None)
+    """
+    within = [e for e in run.get("evaluations", []) if e["real_env_steps"] <= budget]
+    return within[-1] if within else None
+
+
+def steps_to_first_safe(run: dict, level: float = FIRST_SAFE) -> int | None:
+    """The real steps counted up to ``run``'s first training-time evaluation with s_e >= ``level`` (``None``: never)."""
+    return next((e["real_env_steps"] for e in run.get("evaluations", []) if e["safe_rate"] >= level), None)
+
+
+def _value(run: dict, field: str):
+    if field == "data_only":
+        return (run.get("data_only_bound") or {}).get("bound")
+    return run.get(field)
 
 
 def find_metrics(directories) -> list[dict]:
@@ -104,13 +135,26 @@ def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {messag
         if len(variants) > 1:
             warn(f"runs named {name!r} differ in their system's configuration; they are kept apart as {sorted(variants)}.")
     cells = {}
+    reference_steps = {  # the soft barrier's mean real steps per system: the unit of the equal budgets
+        system: statistics.fmean(m["real_env_steps"] for m in by_seed.values())
+        for (method, system), by_seed in groups.items() if method == "soft_barrier"
+    }
     for key, by_seed in groups.items():
         members = [by_seed[k] for k in sorted(by_seed)]
         cell = {"seeds": sorted(by_seed)}
         for label, field, scale, _ in METRICS:
-            values = [scale * m[field] for m in members if m.get(field) is not None]
+            values = [scale * _value(m, field) for m in members if _value(m, field) is not None]
             if values:
-                cell[label] = (statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0)
+                cell[label] = _mean_std(values)
+        unit = reference_steps.get(key[1])
+        for factor in BUDGETS if unit else ():
+            points = [at_budget(m, factor * unit) for m in members]
+            points = [p for p in points if p is not None]
+            if points:
+                cell[f"s_e @{factor}x"] = _mean_std([100.0 * p["safe_rate"] for p in points])
+                cell[f"J @{factor}x"] = _mean_std([p["return_mean"] for p in points])
+        firsts = [steps_to_first_safe(m) for m in members if m.get("evaluations")]  # runs without evaluations (reference) say nothing
+        cell["first_safe"] = ([f for f in firsts if f is not None], len(firsts))
         cell["real_env_steps"] = statistics.fmean(m["real_env_steps"] for m in members)
         unsafe = [m["training_safety"]["unsafe_episodes"] for m in members if "training_safety" in m]
         if unsafe:  # real episodes that entered Su while the method learned (collector batches)
@@ -118,6 +162,18 @@ def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {messag
         cell["train_seconds"] = statistics.fmean(m["timing"]["train_seconds"] for m in members)
         cells[key] = cell
     return cells
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def _first_safe_text(cell: dict) -> str:
+    reached, total = cell.get("first_safe", ([], 0))
+    if not total:
+        return "-"
+    text = f"{statistics.fmean(reached):,.0f}" if reached else "never"
+    return text + (f" ({total - len(reached)} of {total} never)" if reached and len(reached) < total else "")
 
 
 def _fmt(cell: dict, label: str, unit: str) -> str:
@@ -137,10 +193,16 @@ def markdown(cells: dict) -> str:
             row = [_fmt(cells[(algo, s)], label, unit) if (algo, s) in cells else "" for s in systems]
             if any(r not in ("", "-") for r in row):
                 lines.append(f"| {label} | {algo} | " + " | ".join(row) + " |")
+    for label, unit in [("unsafe_training", "")] + [(f"{m} @{f}x", u) for f in BUDGETS for m, u in (("s_e", "%"), ("J", ""))]:
+        name = "unsafe episodes while training" if label == "unsafe_training" else f"{label} the soft barrier's real steps"
+        for algo in algos:
+            row = [_fmt(cells[(algo, s)], label, unit) if (algo, s) in cells else "" for s in systems]
+            if any(r not in ("", "-") for r in row):
+                lines.append(f"| {name} | {algo} | " + " | ".join(row) + " |")
     for algo in algos:
-        row = [_fmt(cells[(algo, s)], "unsafe_training", "") if (algo, s) in cells else "" for s in systems]
+        row = [_first_safe_text(cells[(algo, s)]) if (algo, s) in cells else "" for s in systems]
         if any(r not in ("", "-") for r in row):
-            lines.append(f"| unsafe episodes while training | {algo} | " + " | ".join(row) + " |")
+            lines.append(f"| real steps to the first s_e >= 99.9% | {algo} | " + " | ".join(row) + " |")
     for algo in algos:
         row = []
         for s in systems:
@@ -157,14 +219,19 @@ def csv_text(cells: dict) -> str:
     header = ["algo", "system", "seeds"]
     for label, *_ in METRICS:
         header += [f"{label} mean", f"{label} std"]
-    writer.writerow(header + ["unsafe_training mean", "real_env_steps", "train_seconds"])
+    budget_columns = [f"{m} @{f}x mean" for f in BUDGETS for m in ("s_e", "J")]
+    writer.writerow(header + ["unsafe_training mean", *budget_columns, "first s_e >= 99.9% steps mean", "runs never reaching it",
+                              "real_env_steps", "train_seconds"])
     algos, systems = _order({a for a, _ in cells}, ALGO_ORDER), _order({s for _, s in cells}, SYSTEM_ORDER)
     for (algo, system) in sorted(cells, key=lambda k: (algos.index(k[0]), systems.index(k[1]))):
         c = cells[(algo, system)]
         row = [algo, system, len(c["seeds"])]
         for label, *_ in METRICS:
             row += list(c.get(label, ("", "")))
-        writer.writerow(row + [c.get("unsafe_training", ("",))[0], round(c["real_env_steps"]), round(c["train_seconds"], 1)])
+        reached, total = c.get("first_safe", ([], 0))
+        first = [round(statistics.fmean(reached)) if reached else "", total - len(reached) if total else ""]
+        budgets = [c.get(col.removesuffix(" mean"), ("",))[0] for col in budget_columns]
+        writer.writerow(row + [c.get("unsafe_training", ("",))[0], *budgets, *first, round(c["real_env_steps"]), round(c["train_seconds"], 1)])
     return out.getvalue()
 
 

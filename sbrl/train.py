@@ -116,7 +116,8 @@ def real_step_accounting(cfg: DictConfig, run: TrainingRun) -> dict:
     """Every real env step that shapes the result: the training batches, plus the training-time evaluations when the selection rule reads them.
 
     ``selection.rule=best`` chooses among the training-time evaluations, so their episodes are data
-    and count; with ``last`` they only monitor the run and do not. The final measurement (the
+    and count; with ``imagined`` (the default: it compares evaluations in the model) or ``last`` they
+    only monitor the run and do not. The final measurement (the
     reported s_e and J on fresh seeds) and the noise-free simulator runs behind Delta are listed,
     not counted. ``evaluations`` gives s_e and J against the real steps counted up to each one.
     """
@@ -126,7 +127,7 @@ def real_step_accounting(cfg: DictConfig, run: TrainingRun) -> dict:
     counted = run.selection.rule == "best"
     evaluations = [
         dict(h, real_env_steps=(h["iteration"] + 1) * run.frames_per_batch + (k + 1) * per_evaluation * counted)
-        for k, h in enumerate(run.selection.history)
+        for k, h in enumerate(run.evaluation.history)
     ]
     evaluation = len(evaluations) * per_evaluation
     return {
@@ -155,7 +156,8 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     evaluation = summarize_rollout(real)
     metrics = {
         "system": cfg.env.real.name, "algo": cfg.algo.name, "seed": cfg.seed,
-        "selection": {"rule": run.selection.rule, "min_safe_rate": cfg.selection.min_safe_rate, "iteration": selected},
+        "selection": {"rule": run.selection.rule, "min_safe_rate": cfg.selection.min_safe_rate, "iteration": selected,
+                      "compared": run.selection.history},
         "safe_rate": evaluation.safe_rate, "safe_rate_ci": [evaluation.ci_low, evaluation.ci_high],
         "return_mean": evaluation.return_mean, "return_std": evaluation.return_std,
         "evaluation_episodes": evaluation.episodes, "first_unsafe_steps": evaluation.first_unsafe_steps,

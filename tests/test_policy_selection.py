@@ -40,3 +40,21 @@ def test_best_chooses_the_highest_return_among_safe_iterations(evaluations, best
 
 def test_last_chooses_the_last_iteration_whatever_it_scored():
     assert run_selection("last", [(1.0, -70.0), (0.2, -500.0)]) == 1
+
+
+def test_imagined_rule_compares_evaluations_in_the_model_and_spends_no_real_episode():
+    """The same comparison as best, over ImaginedEvaluationHook results: a known model's imagined s_e and J."""
+    from sbrl.control import reference_controller
+    from sbrl.envs import KnownModelEnv, make
+    from sbrl.evaluation import ImaginedEvaluationHook
+    from sbrl.trainers.selection import PolicySelection as Selection
+
+    real = make("sde2d")
+    assert run_selection("imagined", [(1.0, -80.0), (1.0, -70.0), (0.9, -60.0)]) == 1
+    hook = ImaginedEvaluationHook(KnownModelEnv.from_env(real, seed=0), reference_controller(real), episodes=100, seed=3)
+    selection = Selection(hook, nn.Linear(1, 1), nn.Linear(1, 1), rule="imagined")
+    out = hook()
+    selection()
+    assert selection.history == [{"iteration": 0, "safe_rate": out["imagined/safe_rate"], "return_mean": out["imagined/return_mean"]}]
+    again = ImaginedEvaluationHook(KnownModelEnv.from_env(real, seed=0), reference_controller(real), episodes=100, seed=3)()
+    assert again == out, "an imagined evaluation is reproducible from its seed"

@@ -55,3 +55,26 @@ def test_the_csv_lists_methods_and_systems_in_the_table_order(tmp_path, capsys):
     assert table_main([str(tmp_path), "--csv", str(tmp_path / "t.csv")]) == 0
     rows = [line.split(",")[:2] for line in (tmp_path / "t.csv").read_text().splitlines()[1:]]
     assert rows == [["soft_barrier", "sde2d"], ["soft_barrier", "rocket"], ["ppo_lag", "sde2d"], ["reference", "cartpole"]]
+
+
+def test_equal_budgets_and_steps_to_the_first_safe_evaluation(tmp_path):
+    """A baseline's s_e at 1x and 5x the soft barrier's real steps is its last evaluation within each budget."""
+    runs = []
+    for algo, steps, evaluations in (
+        ("soft_barrier", 100, [(50, 0.5, -90.0), (100, 1.0, -70.0)]),
+        ("ppo_lag", 2000, [(100, 0.2, -300.0), (400, 0.6, -200.0), (500, 0.9995, -150.0), (2000, 1.0, -100.0)]),
+        ("focops", 2000, [(100, 0.2, -300.0), (2000, 0.99, -120.0)]),
+    ):
+        write_run(tmp_path / algo, algo=algo)
+        metrics = json.loads((tmp_path / algo / "metrics.json").read_text())
+        metrics["real_env_steps"] = steps
+        metrics["evaluations"] = [{"real_env_steps": s, "safe_rate": r, "return_mean": j} for s, r, j in evaluations]
+        runs.append(metrics | {"_path": algo})
+    cells = summarize(runs)
+    ppo = cells[("ppo_lag", "sde2d")]
+    assert ppo["s_e @1x"][0] == 20.0 and ppo["s_e @5x"][0] == 99.95 and ppo["J @20x"][0] == -100.0
+    assert ppo["first_safe"] == ([500], 1) and cells[("soft_barrier", "sde2d")]["first_safe"] == ([100], 1)
+    assert cells[("focops", "sde2d")]["first_safe"] == ([], 1)
+    for run in runs:
+        (tmp_path / run["_path"] / "metrics.json").write_text(json.dumps({k: v for k, v in run.items() if k != "_path"}))
+    assert table_main([str(tmp_path)]) == 0

@@ -41,15 +41,17 @@ def test_default_config_trains_sde2d_with_the_soft_barrier():
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("train")
     assert cfg.env.real.name == "sde2d" and cfg.algo.name == "soft_barrier" and cfg.logger._target_.endswith("CSVLogger")
-    assert cfg.final.episodes == 500 and cfg.selection.rule in ("last", "best")
+    assert cfg.final.episodes == 500 and cfg.selection.rule == "imagined"
 
 
 def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
     metrics = run_training(train_config("plots=true"), tmp_path)
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    # every real step that shapes the result: 2 batches of 8 runs, and the 2 evaluations of 20 runs the rule chooses among
-    assert saved["real_env_steps"] == 2 * 8 * 100 + 2 * 20 * 100 == metrics["real_env_steps"]
-    assert saved["real_env_steps_detail"]["training"] == 1600 and [e["real_env_steps"] for e in saved["evaluations"]] == [2800, 5600]
+    # every real step that shapes the result: 2 batches of 8 runs; the default rule compares imagined evaluations, so the
+    # 2 real evaluations of 20 runs only monitor and do not count
+    assert saved["selection"]["rule"] == "imagined" and [c["iteration"] for c in saved["selection"]["compared"]] == [0, 1]
+    assert saved["real_env_steps"] == 2 * 8 * 100 == metrics["real_env_steps"]
+    assert saved["real_env_steps_detail"]["training"] == 1600 and [e["real_env_steps"] for e in saved["evaluations"]] == [800, 1600]
     assert saved["training_safety"]["episodes"] == 16 and len(saved["training_safety"]["per_batch"]) == 2
     assert {"collection", "model", "barrier", "policy", "evaluation", "final_measurement"} <= set(saved["timing"]["phases"])
     assert 0 <= saved["safe_rate"] <= 1 and saved["safe_rate_ci"][0] <= saved["safe_rate"] <= saved["safe_rate_ci"][1]
@@ -68,8 +70,10 @@ def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
 
 
 def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_zero(tmp_path):
-    metrics = run_training(train_config("algo.model=known", "env=rocket", "plots=false"), tmp_path)
+    metrics = run_training(train_config("algo.model=known", "env=rocket", "plots=false", "selection.rule=best"), tmp_path)
     assert max(metrics["bound"]["delta"]) == 0.0 and "model" not in metrics["timing"]["phases"]
+    # selection.rule=best chooses among the real evaluations: 2 batches of 8 runs and 2 evaluations of 20 runs, 40 steps each
+    assert metrics["real_env_steps"] == 2 * 8 * 40 + 2 * 20 * 40 and [e["real_env_steps"] for e in metrics["evaluations"]] == [1120, 2240]
     assert not metrics["model_diagnostics"], "no model/* values are logged without a model phase"
     assert "model_loss" not in load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["modules"]["optimization_stepper"]
 

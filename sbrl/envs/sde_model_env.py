@@ -20,6 +20,9 @@ from sbrl.envs.system import ControlSystem
 from sbrl.modules.neural_sde import SOLVERS, check_sde_interface, euler_maruyama, sdeint_step
 
 
+MEMBER_SAMPLING = ("trajectory", "step")
+
+
 class SDEModelEnv(ModelBasedEnvBase):
     """Imagined rollouts of an SDE model (a :class:`~sbrl.modules.NeuralSDE`) with the known reward and sets.
 
@@ -40,6 +43,12 @@ class SDEModelEnv(ModelBasedEnvBase):
       gradients under the same seed.
     * :meth:`transition` gives the mean and std of one Euler–Maruyama step (the model's Gaussian
       step), which the barrier losses integrate against.
+    * with an ensemble (:class:`~sbrl.modules.NeuralSDEEnsemble`) each imagined trajectory of
+      :meth:`imagine` is stepped by one member drawn from the env's generator at its start
+      (``member_sampling="trajectory"``) or by a fresh draw every step (``"step"``; TorchRL's
+      ``step`` path always draws per step); :meth:`transition` is then the members' Gaussians as
+      one (their mean and total variance), :meth:`member_transitions` each member's, and with
+      ``pessimistic=True`` the barrier losses take the largest E[B(s') | s] over members.
 
     Args:
         sde (nn.Module): the model: a :class:`~sbrl.modules.NeuralSDE`, or any module with its
@@ -58,6 +67,10 @@ class SDEModelEnv(ModelBasedEnvBase):
         solver (str): ``"euler"`` (Euler–Maruyama, default) or ``"milstein"``.
         process_noise (bool): sample the diffusion (default) or roll out the drift only (the same
             switch as the real env's).
+
+        member_sampling (str): ``"trajectory"`` (default) or ``"step"``: how an ensemble's member is
+            drawn in :meth:`imagine` (ignored for a single SDE).
+        pessimistic (bool): the barrier's expectation takes the worst member (see above). Default ``False``.
 
     Example:
         >>> from sbrl.envs import make
@@ -83,6 +96,8 @@ class SDEModelEnv(ModelBasedEnvBase):
         substeps: int = 1,
         solver: str = "euler",
         process_noise: bool = True,
+        member_sampling: str = "trajectory",
+        pessimistic: bool = False,
     ):
         check_sde_interface(sde)
         if not isinstance(safety_spec, SafetySpec):
@@ -108,6 +123,10 @@ class SDEModelEnv(ModelBasedEnvBase):
             raise ValueError(f"action bounds must have {sde.action_dim} entries, got {low.tolist()} and {high.tolist()}.")
         self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
+        if member_sampling not in MEMBER_SAMPLING:
+            raise ValueError(f"member_sampling={member_sampling!r} is unknown; choose one of {MEMBER_SAMPLING}.")
+        self.member_sampling = member_sampling
+        self.pessimistic = check_bool("pessimistic", pessimistic)
         self.rng = torch.Generator(device=self.device)
         seed_generator(self.rng, seed)
         self._make_specs()
@@ -142,6 +161,7 @@ class SDEModelEnv(ModelBasedEnvBase):
             self.sde, safety_spec, self.action_low, self.action_high, self.dt, self.horizon,
             batch_size=self.batch_size, device=self.device, seed=seed,
             substeps=self.substeps, solver=self.solver, process_noise=self.process_noise,
+            member_sampling=self.member_sampling, pessimistic=self.pessimistic,
         )
 
     def transition(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -152,11 +172,33 @@ class SDEModelEnv(ModelBasedEnvBase):
         switched off the std is zero.
         """
         check_last_dim("state", state, self.sde.state_dim)
+        if self.members > 1 and self.sde.assignment is None:
+            # the members' Gaussians as one: their mean, and the total variance (within plus between members)
+            means, stds = self.member_transitions(state, action)
+            return means.mean(0), ((stds**2).mean(0) + means.var(0, unbiased=False)).sqrt()
         action = self._clip(action)
         mean = state + self.sde.drift(state, action) * self.dt
         if not self.process_noise:
             return mean, torch.zeros_like(mean)
         return mean, self.sde.diffusion(state) * math.sqrt(self.dt)
+
+    @property
+    def members(self) -> int:
+        """The model's ensemble size (1 for a single SDE)."""
+        return int(getattr(self.sde, "members", 1))
+
+    def member_transitions(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every member's step Gaussian, means and stds ``(members, *batch, d)`` (one member: a leading 1)."""
+        action = self._clip(action)
+        if self.members == 1:
+            mean, std = self.transition(state, action)
+            return mean.unsqueeze(0), std.unsqueeze(0)
+        mean, std = self.sde.member_transition(state, action, self.dt)
+        return mean, (std if self.process_noise else torch.zeros_like(std))
+
+    def draw_members(self, batch) -> torch.Tensor:
+        """A member index per state of ``batch`` (shape), from this env's generator."""
+        return torch.randint(self.members, tuple(batch), generator=self.rng, device=self.device)
 
     def _make_specs(self) -> None:
         bs, dev = self.batch_size, self.device
@@ -195,6 +237,9 @@ class SDEModelEnv(ModelBasedEnvBase):
         ``torchsde.sdeint`` over ``dt``; ``fused=True`` (what :meth:`imagine` uses) takes the written
         out Euler–Maruyama step instead when the solver is Euler (the same numbers, less overhead).
         """
+        if self.members > 1 and self.sde.assignment is None:  # a step outside imagine: a member per state and step
+            with self.sde.assigned(self.draw_members(state.shape[:-1])):
+                return self.next_state(state, action, fused)
         z = self._draw_noise(state)
         if fused and self.solver == "euler":
             return euler_maruyama(self.sde, state, action, self.dt, z)
@@ -252,9 +297,16 @@ class SDEModelEnv(ModelBasedEnvBase):
         batch = initial_state.shape[:-1]
         state = initial_state
         states, actions = [], []
+        members = self.draw_members(batch) if self.members > 1 else None
         for _ in range(horizon):
             action = self._clip(policy(TensorDict({"observation": state}, batch_size=batch)).get("action"))
-            next_state = self.next_state(state, action, fused=True)
+            if members is None:
+                next_state = self.next_state(state, action, fused=True)
+            else:
+                if self.member_sampling == "step" and states:
+                    members = self.draw_members(batch)
+                with self.sde.assigned(members):
+                    next_state = self.next_state(state, action, fused=True)
             states.append(state)
             actions.append(action)
             state = next_state

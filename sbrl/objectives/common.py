@@ -85,15 +85,23 @@ def supermartingale_increase(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``E[B(s') | s] - B(s)`` under the policy's action and the model's Gaussian step.
 
+    With a pessimistic ensemble model env (``model_env.pessimistic``) E[B(s') | s] is the largest
+    over its members.
+
     Returns ``(increase, stderr, outside)``, the first two of shape ``(n, 1)``, and the mask
     ``(n,)`` of states outside Su (where the supermartingale condition is required: the process is
     stopped on entering Su). With ``through_step=False`` the policy's action and the model's step
     are constants (computed under ``no_grad``), so only the barrier can receive gradients; with
     ``True`` gradients reach whatever the caller has not frozen (see :func:`frozen`).
     """
+    pessimistic = getattr(model_env, "pessimistic", False) and getattr(model_env, "members", 1) > 1
     with torch.set_grad_enabled(through_step and torch.is_grad_enabled()):
-        mean, std = model_env.transition(states, policy_action(policy, states))
+        action = policy_action(policy, states)
+        mean, std = model_env.member_transitions(states, action) if pessimistic else model_env.transition(states, action)
     expected, stderr = expectation(barrier_value, mean, std)
+    if pessimistic:  # the worst member's E[B(s') | s] (and its stderr)
+        worst = expected.argmax(0, keepdim=True)
+        expected, stderr = expected.gather(0, worst).squeeze(0), stderr.gather(0, worst).squeeze(0)
     outside = ~model_env.safety_spec.is_unsafe(states)
     return expected - barrier_value(states), stderr, outside
 

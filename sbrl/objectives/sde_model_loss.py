@@ -11,6 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from sbrl._validation import check_finite, check_last_dim, check_positive_float
+from sbrl.modules.ensemble import NeuralSDEEnsemble
 from sbrl.modules.neural_sde import NeuralSDE
 from sbrl.objectives.common import KeyedInputs
 from sbrl.stats import gaussian_nll
@@ -31,9 +32,16 @@ class SDEModelLoss(KeyedInputs, LossModule):
     Returns a tensordict with ``loss_model_nll`` and detached diagnostics ``model_mse`` (one-step
     mean squared error of the mean prediction) and ``model_pred_std`` (mean predicted step std).
 
+    With a :class:`~sbrl.modules.NeuralSDEEnsemble` every member's NLL is computed in the same
+    batched call; in training (gradients enabled, ``bootstrap=True``) each member weighs each
+    transition by its own Poisson(1) draw (the online bootstrap: every member sees its own resample
+    of the data), and the loss is the mean over members of their weighted means, so each member's
+    gradient is that of its own fit (scaled by 1 / E). :meth:`nll` (the held-out score) is the members' mean NLL.
+
     Args:
-        sde (NeuralSDE): the model.
+        sde (NeuralSDE): the model (or a ``NeuralSDEEnsemble``).
         dt (float): the control interval of the transitions.
+        bootstrap (bool): the members' bootstrap weights (ensembles only). Default ``True``.
 
     Example:
         >>> from sbrl.modules import NeuralSDE
@@ -67,13 +75,14 @@ class SDEModelLoss(KeyedInputs, LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    def __init__(self, sde: NeuralSDE, dt: float):
+    def __init__(self, sde: NeuralSDE, dt: float, bootstrap: bool = True):
         super().__init__()
         self._set_in_keys()
         if not isinstance(sde, NeuralSDE):
             raise TypeError(f"sde must be a sbrl.modules.NeuralSDE, got {type(sde).__name__}.")
         self.sde = sde
         self.dt = check_positive_float("dt", dt)
+        self.bootstrap = bool(bootstrap)
 
 
     def _terms(self, tensordict: TensorDictBase):
@@ -84,23 +93,34 @@ class SDEModelLoss(KeyedInputs, LossModule):
             check_finite(f"SDEModelLoss input {name!r}", value)
         check_last_dim("SDEModelLoss input 'action'", action, self.sde.action_dim)
         check_finite("SDEModelLoss input 'action'", action)
-        mean, std = self.sde.transition(state, action, self.dt)
+        ensemble = isinstance(self.sde, NeuralSDEEnsemble)
+        mean, std = (self.sde.member_transition if ensemble else self.sde.transition)(state, action, self.dt)
         if self.sde.deterministic:
             unit = self.sde.diffusion_scale * math.sqrt(self.dt)
             nll = 0.5 * (((next_state - mean) / unit) ** 2).sum(-1)
         else:
             nll = gaussian_nll(next_state, mean, std).sum(-1)
-        return nll, mean, std, next_state
+        return nll, mean, std, next_state                       # nll (E, *batch) for an ensemble
+
+    def _training_nll(self, nll: torch.Tensor) -> torch.Tensor:
+        if not isinstance(self.sde, NeuralSDEEnsemble):
+            return nll.mean()
+        flat = nll.reshape(nll.shape[0], -1)
+        if not (self.bootstrap and torch.is_grad_enabled()):
+            return flat.mean()
+        weight = torch.poisson(torch.ones_like(flat.detach()))
+        return ((weight * flat).sum(-1) / weight.sum(-1).clamp_min(1.0)).mean()
 
     def nll(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Per-transition NLL (summed over coordinates), shape ``tensordict.batch_size``."""
-        return self._terms(tensordict)[0]
+        nll = self._terms(tensordict)[0]
+        return nll.mean(0) if isinstance(self.sde, NeuralSDEEnsemble) else nll
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         nll, mean, std, next_state = self._terms(tensordict)
         return TensorDict(
             {
-                "loss_model_nll": nll.mean(),
+                "loss_model_nll": self._training_nll(nll),
                 "model_mse": ((next_state - mean) ** 2).mean().detach(),
                 "model_pred_std": std.mean().detach(),
             },

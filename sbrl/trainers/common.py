@@ -32,7 +32,8 @@ class SeedStream(enum.IntEnum):
     ``MODEL_ENV`` (the model env's initial generator), ``NETWORKS`` (initial weights),
     ``BARRIER_LOSS`` (the barrier loss's initial generator), ``BOUND`` (the final bound's
     retraining and samples), ``FINAL_REFIT`` (the model's final refit), ``MODEL_MISMATCH`` (the start
-    states of the per-iteration Delta), ``HELDOUT_RUNS`` (the real runs of the data-only bound), ``FINAL_EVALUATION`` (the
+    states of the per-iteration Delta), ``HELDOUT_RUNS`` (the real runs of the data-only bound), ``IMAGINED_EVALUATION`` (the imagined
+    evaluations of the ``imagined`` selection rule), ``FINAL_EVALUATION`` (the
     reported measurement's fresh evaluation seeds).
     """
 
@@ -50,6 +51,7 @@ class SeedStream(enum.IntEnum):
     FINAL_REFIT = 12
     MODEL_MISMATCH = 13
     HELDOUT_RUNS = 14
+    IMAGINED_EVALUATION = 15
     FINAL_EVALUATION = 10**6
 
 

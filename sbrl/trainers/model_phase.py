@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -85,6 +87,8 @@ class FitResult:
     nll: list[float] = field(default_factory=list)
     mse: float = float("nan")
     pred_std: float = float("nan")
+    heldout_nll: list[float] = field(default_factory=list)   # every ``eval_every`` steps, with a held-out split
+    stopped_at: int | None = None                            # the step early stopping ended the fit at (its best weights kept)
 
 
 def fit_model(
@@ -102,6 +106,9 @@ def fit_model(
     state_box=None,
     action_box=None,
     clamp_box=None,
+    heldout_share: float = 0.0,
+    patience: int = 4,
+    eval_every: int = 25,
 ) -> FitResult:
     """Take ``steps`` gradient steps of ``loss`` (an :class:`SDEModelLoss`) on batches from ``buffer``.
 
@@ -118,6 +125,12 @@ def fit_model(
     transition whose state or next state lies outside S is dropped; the model is fitted on the rest
     only. Such transitions teach nothing about the region the task lives in, and on an unstable
     system (a cart driven hundreds of metres away) they dominate the loss and the normalisation.
+
+    Early stopping: with ``heldout_share > 0`` every ``round(1 / heldout_share)``-th transition of
+    the buffer (by position, so a transition held out once stays held out as the buffer grows) is
+    kept out of training; every ``eval_every`` steps the model's NLL on them is measured, and after
+    ``patience`` measurements without improvement the fit stops and the weights of the best one are
+    restored.
 
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
@@ -137,6 +150,7 @@ def fit_model(
         state_space: S; transitions leaving it are dropped (see above). ``None``: all are used.
         state_box, action_box: known boxes for the inputs' normalisations (see above).
         clamp_box: the box the model's state input is clamped into (see above).
+        heldout_share, patience, eval_every: early stopping (see above; share 0: none).
 
     Example:
         >>> from tensordict import TensorDict
@@ -155,7 +169,20 @@ def fit_model(
     if len(buffer) == 0:
         raise ValueError("the replay buffer is empty; collect real transitions before fitting the model.")
     sde = loss.sde
+    if not 0 <= heldout_share < 1:
+        raise ValueError(f"heldout_share={heldout_share!r} is invalid: expected a number in [0, 1) (0: no early stopping).")
+    patience, eval_every = check_positive_int("patience", patience), check_positive_int("eval_every", eval_every)
     data = None if state_space is None else transitions_inside(buffer[:], loss, state_space)
+    heldout = None
+    if heldout_share > 0:
+        everything = buffer[:]
+        every = max(2, round(1 / heldout_share))
+        held = torch.arange(everything.shape[0], device=everything.device) % every == 0
+        heldout, train = everything[held], everything[~held]
+        if state_space is not None:
+            heldout, data = transitions_inside(heldout, loss, state_space), transitions_inside(train, loss, state_space)
+        else:
+            data = train
     if refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted)):
         everything: TensorDictBase = buffer[:] if data is None else data
         sde.fit_normalization(
@@ -170,6 +197,7 @@ def fit_model(
     # at most one redraw a second, postfix included: piped to a file (a Hydra log, a Slurm job) the
     # bar stays readable instead of writing a postfix update per step
     bar = tqdm(range(steps), desc="model", disable=not progress, leave=False, mininterval=1.0)
+    best, best_state, waited = math.inf, None, 0
     for step in bar:
         batch = buffer.sample(batch_size) if data is None else data[torch.randint(data.shape[0], (batch_size,), device=data.device)]
         out = loss(batch)
@@ -180,5 +208,17 @@ def fit_model(
         result.nll.append(v)
         if progress:
             bar.set_postfix(nll=f"{v:.3f}", refresh=False)
+        if heldout is not None and (step + 1) % eval_every == 0:
+            with torch.no_grad():
+                score = float(loss.nll(heldout).mean())
+            result.heldout_nll.append(score)
+            if score < best:
+                best, best_state, waited = score, copy.deepcopy(sde.state_dict()), 0
+            else:
+                waited += 1
+                if waited >= patience:
+                    sde.load_state_dict(best_state)
+                    result.stopped_at = step + 1
+                    break
     result.mse, result.pred_std = float(out["model_mse"]), float(out["model_pred_std"])
     return result

@@ -8,7 +8,7 @@ from torchrl.trainers import TrainerHookBase
 
 from sbrl._validation import check_fraction
 
-SELECTION_RULES = ("last", "best")
+SELECTION_RULES = ("last", "best", "imagined")
 
 
 class PolicySelection(TrainerHookBase):
@@ -17,6 +17,9 @@ class PolicySelection(TrainerHookBase):
     * ``"last"``: the policy after the last iteration.
     * ``"best"``: among evaluations with ``safe_rate >= min_safe_rate`` the one with the highest
       mean return; if none reaches it, the highest safe rate (ties: the higher return).
+    * ``"imagined"``: the same comparison over evaluations in the model
+      (:class:`~sbrl.evaluation.ImaginedEvaluationHook`: imagined s_e and J), so the choice spends
+      no real episode; ``evaluation`` is then that hook. The comparison itself is the same code.
 
     Registered at ``"post_steps_log"`` after a :class:`~sbrl.evaluation.SafetyEvaluationHook`,
     whose ``last`` evaluation it reads whenever that hook evaluated in the same iteration. The
@@ -25,9 +28,10 @@ class PolicySelection(TrainerHookBase):
     weights, so a resumed run keeps its choice.
 
     Args:
-        evaluation (SafetyEvaluationHook): the hook whose evaluations are compared.
+        evaluation (SafetyEvaluationHook or ImaginedEvaluationHook): the hook whose evaluations are
+            compared (anything with a ``last`` result carrying ``safe_rate`` and ``return_mean``).
         policy, barrier: the trained networks (copied when selected).
-        rule (str): ``"last"`` or ``"best"``.
+        rule (str): ``"last"``, ``"best"`` or ``"imagined"``.
         min_safe_rate (float in [0, 1]): the safe rate a ``"best"`` candidate must reach.
 
     Example:

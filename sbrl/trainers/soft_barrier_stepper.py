@@ -16,7 +16,8 @@ from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
 from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.accounting import PhaseClock
-from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
+from sbrl.objectives.common import policy_action
+from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
@@ -46,6 +47,12 @@ class PhaseSizes:
             fitted on (inside S with ``model_data="state_space"``); ``"state_space"``: by the box of
             S and the action bounds. On the reference controllers' data the first fits markedly
             better (``benchmarks/model_quality.py``).
+        model_heldout_share: share of the replayed transitions held out of the model's fit for
+            early stopping (:func:`~sbrl.trainers.model_phase.fit_model`; 0: none, every step runs).
+        model_patience: held-out measurements (every 25 steps) without improvement before the fit stops.
+        model_member_sampling: ``"trajectory"`` or ``"step"``: how imagined rollouts draw an
+            ensemble member (``algo.networks.model_members`` > 1; :class:`~sbrl.envs.SDEModelEnv`).
+        model_pessimistic: the barrier's expectation takes the worst member (ensembles only).
         barrier_steps: barrier steps per iteration (K_barrier).
         barrier_batch_size: visited states per barrier step.
         barrier_lr: Adam learning rate of the barrier.
@@ -76,6 +83,10 @@ class PhaseSizes:
     model_data: str = "state_space"
     model_region_margin: float = 1.0
     model_normalization: str = "data"
+    model_heldout_share: float = 0.0
+    model_patience: int = 4
+    model_member_sampling: str = "trajectory"
+    model_pessimistic: bool = False
     barrier_steps: int = 200
     barrier_batch_size: int = 512
     barrier_lr: float = 1e-3
@@ -92,14 +103,17 @@ class PhaseSizes:
     value_lr: float = 1e-3
 
     def __post_init__(self):
-        for name in ("model_steps", "model_batch_size", "barrier_steps", "barrier_batch_size", "imagined_episodes", "policy_steps", "policy_batch_size"):
+        for name in ("model_steps", "model_batch_size", "model_patience", "barrier_steps", "barrier_batch_size", "imagined_episodes", "policy_steps", "policy_batch_size"):
             check_positive_int(name, getattr(self, name))
         for name in ("model_lr", "barrier_lr", "policy_lr", "policy_grad_clip", "value_lr"):
             check_positive_float(name, getattr(self, name))
         check_fraction("model_lr_decay", self.model_lr_decay)
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
             raise ValueError(f"model_region_margin={self.model_region_margin!r} is invalid: expected a number >= 0.")
-        for name, choices in (("model_data", ("state_space", "all")), ("model_normalization", ("state_space", "data"))):
+        for name, choices in (
+            ("model_data", ("state_space", "all")), ("model_normalization", ("state_space", "data")),
+            ("model_member_sampling", ("trajectory", "step")),
+        ):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name}={getattr(self, name)!r} is unknown; choose one of {choices}.")
         for first, second, rest in (("state_space_share", "replay_share", "barrier's states"), ("policy_initial_share", "policy_replay_share", "policy's start states")):
@@ -252,9 +266,17 @@ class SoftBarrierStepper(OptimizationStepper):
             state_space=None if region is None else Box(*region),
             state_box=spec.state_box() if known else None,
             action_box=(self.model_env.action_low, self.model_env.action_high) if known else None,
-            clamp_box=region,
+            clamp_box=region, heldout_share=s.model_heldout_share, patience=s.model_patience,
             **kwargs,
         )
+
+    @torch.no_grad()
+    def disagreement(self, episodes: int = 64) -> float:
+        """The ensemble's disagreement where the policy goes: the mean over imagined states of the
+        norm of the members' spread (std) of the predicted next-state mean, in state units."""
+        states = imagined_states(self.model_env, self.policy_loss.policy, episodes)
+        means, _ = self.model_env.member_transitions(states, policy_action(self.policy_loss.policy, states))
+        return float(means.std(0, unbiased=False).norm(dim=-1).mean())
 
     def model_region(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The box the model is fitted in (``None`` with ``model_data="all"``)."""
@@ -270,7 +292,10 @@ class SoftBarrierStepper(OptimizationStepper):
         if self.model_loss is not None:  # a known model (KnownModelEnv) has no model phase
             heldout = self.heldout_nll(sub_batch)
             fit = self.clock.timed("model", self._fit_model)
-            metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std}
+            metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std,
+                       "model/steps": len(fit.nll)}
+            if self.model_env.members > 1:
+                metrics["model/disagreement"] = self.disagreement()
 
         policy = self.policy_loss.policy
         replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None

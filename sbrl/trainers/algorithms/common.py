@@ -25,7 +25,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.trainers import Trainer, TrainerHookBase, UpdateWeights
 
-from sbrl.evaluation import SafetyEvaluation, SafetyEvaluationHook
+from sbrl.evaluation import ImaginedEvaluationHook, SafetyEvaluation, SafetyEvaluationHook
 from sbrl.plotting import plot_curves, plot_series, plot_trajectories, save_figure
 from sbrl.trainers.accounting import PhaseClock, TrainingSafetyHook
 from sbrl.trainers.checkpointing import CheckpointHook
@@ -130,10 +130,15 @@ class CommonHooks:
 
 def attach_common_hooks(
     cfg, trainer, collector, real_env, policy, barrier, replay, run_dir: Path, extra, eta, eta_label: str = "eta",
-    diagnostics=(), clock: PhaseClock | None = None,
+    diagnostics=(), clock: PhaseClock | None = None, imagined: ImaginedEvaluationHook | None = None,
 ) -> CommonHooks:
     """Phase clock, training safety, replay buffer (if any), weight sync, evaluation, the algorithm's ``diagnostics``
-    hooks, selection, progress and checkpoint hooks, in this order (the clock's end-of-iteration mark last)."""
+    hooks, selection, progress and checkpoint hooks, in this order (the clock's end-of-iteration mark last).
+
+    ``selection.rule=imagined`` compares the evaluations of ``imagined`` (the algorithm's
+    :class:`~sbrl.evaluation.ImaginedEvaluationHook`, registered before the selection); an
+    algorithm without a model has none, and its rule falls back to ``last`` (which also spends no
+    real episode), as ``metrics.json``'s ``selection.rule`` then says."""
     clock = PhaseClock() if clock is None else clock
     clock.register(trainer)
     training_safety = TrainingSafetyHook()
@@ -149,7 +154,15 @@ def attach_common_hooks(
     for hook in diagnostics:
         hook.clock = clock
         hook.register(trainer)
-    selection = PolicySelection(evaluation, policy, barrier if barrier is not None else torch.nn.Module(), cfg.selection.rule, cfg.selection.min_safe_rate)
+    rule, compared = cfg.selection.rule, evaluation
+    if rule == "imagined":
+        if imagined is None:
+            rule = "last"
+        else:
+            imagined.clock = clock
+            imagined.register(trainer)
+            compared = imagined
+    selection = PolicySelection(compared, policy, barrier if barrier is not None else torch.nn.Module(), rule, cfg.selection.min_safe_rate)
     selection.register(trainer)
     ProgressDescription(evaluation, eta, eta_label).register(trainer)
     checkpoint = CheckpointHook(run_dir / cfg.checkpoint.file, cfg.checkpoint.every, extra=extra)
@@ -191,7 +204,7 @@ class TrainingRun:
     def checkpoint(self) -> CheckpointHook:
         return self.hooks.checkpoint
 
-    curves = ("eval/safe_rate", "eval/return_mean", "train/unsafe_episodes")
+    curves = ("eval/safe_rate", "eval/return_mean", "train/unsafe_episodes", "imagined/safe_rate", "imagined/return_mean")
 
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The algorithm's metrics of the selected policy, beside s_e and J (none here)."""

@@ -13,8 +13,8 @@ from omegaconf import DictConfig, OmegaConf
 from sbrl.configs import BarrierLossConfig
 from sbrl.envs import KnownModelEnv, SDEModelEnv
 from sbrl.certificates import data_only_bound, grid_check
-from sbrl.evaluation import ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
-from sbrl.modules import DeterministicPolicy, NeuralSDE, SoftBarrier, make_value_network
+from sbrl.evaluation import ImaginedEvaluationHook, ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
+from sbrl.modules import DeterministicPolicy, NeuralSDE, NeuralSDEEnsemble, SoftBarrier, make_value_network
 from sbrl.objectives import ImaginedValueLoss, SDEModelLoss
 from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
 from sbrl.trainers.algorithms.common import (
@@ -43,7 +43,7 @@ class SoftBarrierRun(TrainingRun):
     replay: AccumulatingReplay = None
     barrier_loss_kwargs: dict = None
 
-    curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/delta_*")
+    curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/disagreement", "model/delta_*")
 
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The practical bound of the selected policy (``algo.bound``), after a longer model fit on the run's real data."""
@@ -158,8 +158,14 @@ class SoftBarrierAlgorithm:
         if algo.model == "known":
             model_env, model_loss = KnownModelEnv.from_env(real, batch_size=None, device=device, seed=model_seed), None
         else:
-            sde = NeuralSDE(system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip).to(device)
-            model_env = SDEModelEnv.from_env(real, sde, batch_size=None, device=device, seed=model_seed)
+            kind = dict(cls=NeuralSDE) if net.model_members == 1 else dict(cls=NeuralSDEEnsemble, members=net.model_members)
+            sde = kind.pop("cls")(
+                system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip, **kind
+            ).to(device)
+            model_env = SDEModelEnv.from_env(
+                real, sde, batch_size=None, device=device, seed=model_seed,
+                member_sampling=algo.loop.model_member_sampling, pessimistic=algo.loop.model_pessimistic,
+            )
             model_loss = SDEModelLoss(sde, dt=model_env.dt)
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth).to(device)
         barrier = SoftBarrier.from_spec(
@@ -185,6 +191,7 @@ class SoftBarrierAlgorithm:
         hooks = attach_common_hooks(
             cfg, trainer, collector, real, policy, barrier, replay, run_dir, extra, lambda: last_logged(trainer, "barrier/eta_hat"),
             diagnostics=[mismatch] if model_loss is not None else [], clock=clock,
+            imagined=ImaginedEvaluationHook(model_env, policy, episodes=cfg.evaluation.episodes, seed=derived_seed(cfg.seed, SeedStream.IMAGINED_EVALUATION)),
         )
         return SoftBarrierRun(
             trainer=trainer, real_env=real, policy=policy, hooks=hooks,

@@ -1,0 +1,134 @@
+"""The neural SDE ensemble: batched members, bootstrap, member sampling, pessimism, early stopping."""
+
+import pytest
+import torch
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from sbrl.control import reference_controller
+from sbrl.envs import SDEModelEnv, make
+from sbrl.modules import EnsembleLinear, NeuralSDE, NeuralSDEEnsemble, SoftBarrier
+from sbrl.objectives import SDEModelLoss
+from sbrl.objectives.common import supermartingale_increase
+from sbrl.modules import GaussianExpectation
+from sbrl.stats import gaussian_nll
+from sbrl.trainers import collect_transitions, fit_model
+
+
+def _data(name="sde2d", frames=2000, seed=0):
+    real = make(name, batch_size=20, seed=seed)
+    rb = ReplayBuffer(storage=LazyTensorStorage(frames))
+    rb.extend(collect_transitions(real, frames, policy=reference_controller(real)))
+    return real, rb
+
+
+def test_members_are_evaluated_in_one_call_per_layer_and_differ():
+    torch.manual_seed(0)
+    sde = NeuralSDEEnsemble(2, 1, members=5, hidden=16, depth=2)
+    calls = []
+    for layer in sde.modules():
+        if isinstance(layer, EnsembleLinear):
+            layer.register_forward_hook(lambda *args: calls.append(1))
+    layers = sum(isinstance(m, EnsembleLinear) for m in sde.modules())
+    s, a = torch.randn(64, 2), torch.randn(64, 1)
+    f = sde.member_drift(s, a)
+    sde.member_diffusion(s)
+    assert f.shape == (5, 64, 2) and len(calls) == layers    # each layer once, for all 5 members
+    assert all(not torch.allclose(f[0], f[k]) for k in range(1, 5))
+    torch.testing.assert_close(sde.drift(s, a), f.mean(0))  # unassigned: the members' mean
+    with pytest.raises(ValueError, match="member indices"):
+        with sde.assigned(torch.full((64,), 5)):
+            pass
+    with pytest.raises(ValueError, match="batch shape"):
+        with sde.assigned(torch.zeros(3, dtype=torch.long)):
+            sde.drift(s, a)
+
+
+def test_each_member_fits_its_own_bootstrap_of_the_data():
+    """Two members started identical stay identical without the bootstrap and part with it."""
+    real, rb = _data()
+    spreads = {}
+    for bootstrap in (False, True):
+        torch.manual_seed(0)
+        sde = NeuralSDEEnsemble(2, 1, members=2, hidden=16, depth=1)
+        with torch.no_grad():
+            for p in sde.parameters():
+                if p.dim() == 3:
+                    p[1].copy_(p[0])
+        loss = SDEModelLoss(sde, dt=real.system.dt, bootstrap=bootstrap)
+        result = fit_model(loss, rb, steps=60, batch_size=128)
+        with torch.no_grad():
+            f = sde.member_drift(rb[:256]["observation"], torch.zeros(256, 1))
+        spreads[bootstrap] = float((f[0] - f[1]).abs().max())
+        assert result.nll[-1] < result.nll[0]
+    assert spreads[False] == 0.0 and spreads[True] > 1e-3
+
+
+def test_member_sampling_rollouts_are_reproducible_from_their_seed():
+    torch.manual_seed(0)
+    real = make("sde2d")
+    sde = NeuralSDEEnsemble(2, 1, members=4, hidden=16, depth=1)
+    policy = reference_controller(real)
+    start = real.safety_spec.sample_initial(32, torch.Generator().manual_seed(0))
+    runs = {}
+    for sampling in ("trajectory", "step"):
+        for seed in (0, 0, 1):
+            env = SDEModelEnv.from_env(real, sde, batch_size=None, seed=seed, member_sampling=sampling)
+            with torch.no_grad():
+                runs.setdefault(sampling, []).append(env.imagine(policy, start, 20).get(("next", "observation")))
+    for sampling, (a, b, c) in runs.items():
+        assert torch.equal(a, b) and not torch.equal(a, c)
+    assert not torch.equal(runs["trajectory"][0], runs["step"][0])
+    with pytest.raises(ValueError, match="member_sampling"):
+        SDEModelEnv.from_env(real, sde, member_sampling="episode")
+
+
+def test_pessimistic_expectation_takes_the_worst_member():
+    torch.manual_seed(0)
+    real = make("sde2d")
+    sde = NeuralSDEEnsemble(2, 1, members=3, hidden=16, depth=1)
+    barrier = SoftBarrier.from_spec(real.safety_spec, hidden=8)
+    policy = reference_controller(real)
+    states = real.safety_spec.sample_state_space(256)
+    expectation = GaussianExpectation()
+    worst = SDEModelEnv.from_env(real, sde, batch_size=None, pessimistic=True)
+    increase, _, _ = supermartingale_increase(barrier.value, worst, policy, states, expectation)
+    plain = SDEModelEnv.from_env(real, sde, batch_size=None)
+    for member in range(3):
+        with sde.assigned(torch.full((256,), member)):
+            each, _, _ = supermartingale_increase(barrier.value, plain, policy, states, expectation)
+        assert bool((increase >= each - 1e-6).all())
+    mixture, _, _ = supermartingale_increase(barrier.value, plain, policy, states, expectation)
+    assert float(increase.mean()) > float(mixture.mean()) - 1e-6
+
+
+def test_early_stopping_ends_the_fit_and_keeps_the_best_weights():
+    real, rb = _data()
+    torch.manual_seed(0)
+    sde = NeuralSDE(2, 1, hidden=16, depth=1)
+    loss = SDEModelLoss(sde, dt=real.system.dt)
+    result = fit_model(loss, rb, steps=2000, batch_size=16, lr=0.05, heldout_share=0.2, patience=2, eval_every=10)
+    assert result.stopped_at is not None and result.stopped_at < 2000
+    every = 5
+    heldout = rb[:][torch.arange(len(rb)) % every == 0]
+    with torch.no_grad():
+        assert float(loss.nll(heldout).mean()) == pytest.approx(min(result.heldout_nll), rel=1e-5)
+    with pytest.raises(ValueError, match="heldout_share"):
+        fit_model(loss, rb, steps=1, heldout_share=1.0)
+
+
+def test_ensemble_loss_scores_the_members_mean_and_checkpoints(tmp_path):
+    real, rb = _data(frames=400)
+    sde = NeuralSDEEnsemble(2, 1, members=3, hidden=8, depth=1)
+    loss = SDEModelLoss(sde, dt=real.system.dt)
+    fit_model(loss, rb, steps=5, batch_size=64)
+    batch = rb[:100]
+    with torch.no_grad():
+        means, stds = sde.member_transition(batch["observation"], batch["action"], real.system.dt)
+        by_hand = gaussian_nll(batch["next", "observation"], means, stds).sum(-1).mean(0)     # (100,)
+        torch.testing.assert_close(loss.nll(batch), by_hand)
+        torch.testing.assert_close(loss(batch)["loss_model_nll"], by_hand.mean())             # no bootstrap without gradients
+    torch.save(sde.state_dict(), tmp_path / "m.pt")
+    other = NeuralSDEEnsemble(2, 1, members=3, hidden=8, depth=1)
+    other.load_state_dict(torch.load(tmp_path / "m.pt", weights_only=True))
+    with torch.no_grad():
+        torch.testing.assert_close(other.member_transition(batch["observation"], batch["action"], real.system.dt)[0], means)
