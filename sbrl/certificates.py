@@ -154,7 +154,7 @@ def data_only_bound(
     expectation = expectation or GaussianExpectation()
     lam_u = float(barrier.value(spec.sample_unsafe(8192, generator)).min())
     eta = float(barrier.value(spec.sample_initial(8192, generator)).max())
-    states = imagined_states(model_env, policy, episodes)
+    states = imagined_states(model_env.with_safety_spec(spec, seed=seed), policy, episodes)  # a copy with its own generator
     increase, _, outside = supermartingale_increase(barrier.value, model_env, policy, states, expectation)
     c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
     error = model_error_term(barrier, model_env, heldout_runs, expectation, confidence, mask=alive_mask(heldout_runs))

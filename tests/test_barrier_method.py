@@ -117,6 +117,27 @@ def test_barrier_loss_moves_only_the_barrier():
     assert _grads(barrier) and not _grads(sde) and not _grads(policy)
 
 
+def test_trajectory_eta_reduction_reaches_every_run_and_stays_below_the_max():
+    """With the max over all states almost all the gradient goes to the worst run; per trajectory every run gets its share."""
+    real, sde, model, policy, barrier = _pieces()
+    with torch.no_grad():
+        barrier.module.mlp[-1].weight.mul_(5.0)   # a steeper barrier: runs differ clearly in their largest B
+        barrier.module.mlp[-1].bias.zero_()
+    start = real.safety_spec.sample_initial(16, torch.Generator().manual_seed(0)).requires_grad_(True)
+    share, values = {}, {}
+    for reduction in ("all", "trajectory"):
+        loss = SoftBarrierPolicyLoss(policy, barrier, model, horizon=10, eta_reduction=reduction, temperature=1e4, eta_penalty="log")
+        model.rng.manual_seed(0)
+        out = loss(TensorDict({"observation": start}, [16]))
+        (grad,) = torch.autograd.grad(out["loss_eta"], start)
+        norms = grad.norm(dim=-1)
+        share[reduction], values[reduction] = (int((norms > 0).sum()), float(norms.max() / norms.sum())), float(out["loss_eta"].detach())
+    assert share["all"][1] > 0.9 and share["trajectory"] == (16, pytest.approx(share["trajectory"][1])) and share["trajectory"][1] < 0.2
+    assert values["trajectory"] <= values["all"] + 1e-6
+    with pytest.raises(ValueError, match="eta_reduction"):
+        SoftBarrierPolicyLoss(policy, barrier, model, eta_reduction="mean")
+
+
 def test_log_initial_term_pulls_a_saturated_barrier_back_from_one():
     """B = 1 everywhere is a trivial supermartingale; only the log S0 term still has a gradient out of it."""
     real, sde, model, policy, barrier = _pieces()
@@ -241,7 +262,7 @@ def test_safety_evaluation_hook_on_a_stock_trainer(tmp_path):
     assert hook.count == 3 and hook.last is not None and 0 <= hook.last.safe_rate <= 1
     logged = list(tmp_path.rglob("eval_safe_rate*")) + list(tmp_path.rglob("*safe_rate*"))
     assert logged, f"nothing logged under {tmp_path}: {list(tmp_path.rglob('*'))}"
-    assert hook.state_dict() == {"count": 3}
+    assert hook.state_dict()["count"] == 3 and [h["iteration"] for h in hook.state_dict()["history"]] == [0, 2]  # interval 2
 
 
 # -- statistics, sets and bounds ----------------------------------------------------------------------

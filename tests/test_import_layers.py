@@ -17,7 +17,7 @@ LAYERS = [
     ("sbrl.trainers.common", "sbrl.trainers.model_phase", "sbrl.trainers.barrier_phase", "sbrl.trainers.policy_phase",
      "sbrl.trainers.soft_barrier_stepper", "sbrl.trainers.cmdp_stepper", "sbrl.trainers.replay", "sbrl.trainers.selection",
      "sbrl.trainers.checkpointing", "sbrl.trainers.trainer_state", "sbrl.trainers.accounting", "sbrl.trainers.__init__"),
-    ("sbrl.evaluation", "sbrl.plotting", "sbrl.configs"),
+    ("sbrl.evaluation", "sbrl.certificates", "sbrl.plotting", "sbrl.configs"),
     ("sbrl.trainers.algorithms",),
     ("sbrl.train", "sbrl.demo", "sbrl.table", "sbrl.__init__"),
 ]

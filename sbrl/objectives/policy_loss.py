@@ -32,7 +32,19 @@ def smooth_max(values: torch.Tensor, temperature: float) -> torch.Tensor:
     return (torch.softmax(temperature * flat, 0) * flat).sum()
 
 
+def smooth_max_per_row(values: torch.Tensor, temperature: float) -> torch.Tensor:
+    """:func:`smooth_max` of each row ``values[i]`` (all its other dimensions), shape ``(rows,)``.
+
+    Example:
+        >>> smooth_max_per_row(torch.tensor([[0.1, 0.9], [0.2, 0.3]]), 1000.0)
+        tensor([0.9000, 0.3000])
+    """
+    flat = values.reshape(values.shape[0], -1)
+    return (torch.softmax(temperature * flat, -1) * flat).sum(-1)
+
+
 ETA_PENALTIES = ("square", "log")
+ETA_REDUCTIONS = ("all", "trajectory")
 
 
 class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
@@ -84,6 +96,10 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
             bootstraps the return after ``horizon`` steps (needs gamma < 1); ``None`` (default): the
             plain discounted sum over the rollout.
         lmbda (float in [0, 1]): TD(lambda) mixing of the bootstrapped return. Default 0.95.
+        eta_reduction (str): ``"all"`` (default): the smooth maximum over all imagined states of the
+            batch (the paper's max B, whose gradient reaches only the few worst states);
+            ``"trajectory"``: the mean over trajectories of each one's smooth maximum, so every
+            imagined run that nears Su is pushed back (a surrogate: it never exceeds the max).
 
     Example:
         >>> from sbrl.envs import SDEModelEnv, make
@@ -129,6 +145,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         expectation: GaussianExpectation | None = None,
         value_network=None,
         lmbda: float = 0.95,
+        eta_reduction: str = "all",
     ):
         super().__init__()
         self._set_in_keys()
@@ -157,6 +174,9 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
             if self.gamma >= 1:
                 raise ValueError("gamma=1 is invalid with a value_network: expected gamma < 1 (e.g. 0.97), since imagined rollouts carry no time-to-go.")
         self.value_network = value_network
+        if eta_reduction not in ETA_REDUCTIONS:
+            raise ValueError(f"eta_reduction={eta_reduction!r} is unknown; choose one of {ETA_REDUCTIONS}.")
+        self.eta_reduction = eta_reduction
 
     def effective_horizon(self) -> float:
         """The steps the return sums over: ``horizon``, or with a value network ``min(model horizon, 1 / (1 - gamma))``."""
@@ -180,9 +200,12 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         return (returns * discount).sum(-1).mean() / discount.sum()
 
     def _eta_term(self, b: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        if self.eta_penalty == "square":
-            return smooth_max(b, self.temperature) ** 2
-        return smooth_max(torch.nn.functional.softplus(self.barrier.logit(states)), self.temperature)
+        values = b if self.eta_penalty == "square" else torch.nn.functional.softplus(self.barrier.logit(states))
+        if self.eta_reduction == "all":
+            top = smooth_max(values, self.temperature)
+        else:
+            top = smooth_max_per_row(values, self.temperature)
+        return (top**2 if self.eta_penalty == "square" else top).mean()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         start = self.get_states(tensordict, "observation", self.barrier.state_dim)
