@@ -17,29 +17,12 @@ import time
 
 import torch
 from tensordict.nn import TensorDictModule
-from torch import nn
 
 from sbrl.certificates import data_only_bound
 from sbrl.envs import Box, NormReward, Point, SafetySpec, SDEModelEnv
-from sbrl.modules import SoftBarrier
+from sbrl.modules import BrownianMotionWithDrift, SoftBarrier
 from sbrl.objectives import BarrierLoss
 from sbrl.trainers.barrier_phase import fit_barrier
-
-
-class ConstantDrift(nn.Module):
-    """``dx = mu dt + sigma dW`` in the NeuralSDE interface (the action is ignored)."""
-
-    state_dim, action_dim = 1, 1
-
-    def __init__(self, mu: float, sigma: float):
-        super().__init__()
-        self.mu, self.sigma = mu, sigma
-
-    def drift(self, state, action):
-        return torch.full_like(state, self.mu)
-
-    def diffusion(self, state):
-        return torch.full_like(state, self.sigma)
 
 
 def runs(env, policy, episodes: int, seed: int):
@@ -53,7 +36,7 @@ def main() -> None:
     spec = SafetySpec(1, Point([-1.0]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-4.0], [1.0]), NormReward((0,)))
     kwargs = dict(dt=0.1, horizon=100, batch_size=None)
     policy = TensorDictModule(lambda obs: torch.zeros_like(obs), in_keys=["observation"], out_keys=["action"])
-    real = SDEModelEnv(ConstantDrift(-1.0, 1.0), spec, [-1.0], [1.0], seed=1, **kwargs)
+    real = SDEModelEnv(BrownianMotionWithDrift(-1.0, 1.0), spec, [-1.0], [1.0], seed=1, **kwargs)
     truth = 1.0 - float((runs(real, policy, 200_000, seed=2).get(("next", "cost")).squeeze(-1).amax(-1) > 0).float().mean())
     held_out = runs(real, policy, 200, seed=3)
     print(f"torch {torch.__version__}, torch.get_num_threads() = {torch.get_num_threads()}; true safe probability {truth:.4f} (200,000 paths)")
@@ -61,7 +44,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for mu in (-1.0, -1.5, -2.0):
         torch.manual_seed(0)
-        model = SDEModelEnv(ConstantDrift(mu, 1.0), spec, [-1.0], [1.0], seed=0, **kwargs)
+        model = SDEModelEnv(BrownianMotionWithDrift(mu, 1.0), spec, [-1.0], [1.0], seed=0, **kwargs)
         barrier = SoftBarrier.from_spec(spec)
         generator = torch.Generator().manual_seed(0)
         fit_barrier(BarrierLoss(barrier, model, policy, seed=0), lambda step: spec.sample_state_space(256, generator), steps=800)

@@ -12,25 +12,9 @@ from sbrl._validation import MissingKeyError
 from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
 from sbrl.envs import Ball, Box, ControlSystem, NormReward, Point, Product, SafeControlEnv, SafetySpec, SDEModelEnv, UnitSphere, make
 from sbrl.evaluation import c_martingale_bound, evaluate_policy, practical_lower_bound, summarize_rollout
-from sbrl.modules import DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier, gauss_hermite, sigma_points
+from sbrl.modules import BrownianMotionWithDrift, DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier, gauss_hermite, sigma_points
 from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss, smooth_max
 from sbrl.stats import clopper_pearson
-
-
-class ConstantDrift(nn.Module):
-    """Known dynamics with the NeuralSDE interface: ``ds = mu dt + sigma dW`` (the action is ignored)."""
-
-    state_dim, action_dim = 1, 1
-
-    def __init__(self, mu: float, sigma: float):
-        super().__init__()
-        self.mu, self.sigma = mu, sigma
-
-    def drift(self, state, action):
-        return torch.full_like(state, self.mu)
-
-    def diffusion(self, state):
-        return torch.full_like(state, self.sigma)
 
 
 def zero_policy():
@@ -44,7 +28,7 @@ def test_barrier_bound_on_brownian_motion_with_drift_is_valid_and_tight(d, sigma
     mu = -1.0
     true_unsafe = math.exp(-2 * abs(mu) * d / sigma**2) if sigma > 0 else 0.0
     spec = SafetySpec(1, Point([-d]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-4.0], [1.0]), NormReward((0,)))
-    model = SDEModelEnv(ConstantDrift(mu, sigma), spec, [-1.0], [1.0], dt=0.1, horizon=100, batch_size=None, seed=0)
+    model = SDEModelEnv(BrownianMotionWithDrift(mu, sigma), spec, [-1.0], [1.0], dt=0.1, horizon=100, batch_size=None, seed=0)
     barrier = SoftBarrier.from_spec(spec)
     loss = BarrierLoss(barrier, model, zero_policy(), seed=0)
     generator = torch.Generator().manual_seed(0)
@@ -393,7 +377,7 @@ def test_the_known_model_is_the_real_system_step_for_step(name):
 def test_ville_is_null_where_the_supermartingale_condition_fails_and_vacuous_bounds_are_flagged():
     """Drift +1 towards Su from -0.5: B cannot be a supermartingale there, so Ville's number is withheld."""
     spec = SafetySpec(1, Point([-0.5]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-4.0], [1.0]), NormReward((0,)))
-    model = SDEModelEnv(ConstantDrift(1.0, 0.5), spec, [-1.0], [1.0], dt=0.1, horizon=40, batch_size=None, seed=0)
+    model = SDEModelEnv(BrownianMotionWithDrift(1.0, 0.5), spec, [-1.0], [1.0], dt=0.1, horizon=40, batch_size=None, seed=0)
     real = SafeControlEnv(_ConstantDriftSystem(spec, 1.0, 0.5), seed=0)
     bound = practical_lower_bound(real, model, zero_policy(), SoftBarrier.from_spec(spec, hidden=16, depth=1), steps=50,
                                   episodes=20, batch_size=128, seed=0, safe_rate=0.0)
@@ -404,7 +388,7 @@ def test_ville_is_null_where_the_supermartingale_condition_fails_and_vacuous_bou
 
 
 class _ConstantDriftSystem(ControlSystem):
-    """The ConstantDrift dynamics as a real system (for the evaluator's noise-free Delta)."""
+    """The BrownianMotionWithDrift dynamics as a real system (for the evaluator's noise-free Delta)."""
 
     def __init__(self, spec, mu, sigma):
         super().__init__(1, [-1.0], [1.0], dt=0.1, substeps=1, horizon=40, noise_std=[sigma], noise_per_substep=False,

@@ -5,28 +5,13 @@ import math
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
-from torch import nn
 
 from sbrl.certificates import alive_mask, barrier_lipschitz, data_only_bound, grid_check, model_error_term
 from sbrl.control import reference_controller
 from sbrl.envs import Box, KnownModelEnv, NormReward, Point, SafetySpec, SDEModelEnv, make
-from sbrl.modules import SoftBarrier
+from sbrl.modules import BrownianMotionWithDrift, SoftBarrier
 from sbrl.objectives import BarrierLoss
 from sbrl.trainers.barrier_phase import fit_barrier
-
-
-class ConstantDrift(nn.Module):
-    state_dim, action_dim = 1, 1
-
-    def __init__(self, mu: float, sigma: float):
-        super().__init__()
-        self.mu, self.sigma = mu, sigma
-
-    def drift(self, state, action):
-        return torch.full_like(state, self.mu)
-
-    def diffusion(self, state):
-        return torch.full_like(state, self.sigma)
 
 
 def zero_policy():
@@ -49,8 +34,8 @@ def test_data_only_bound_stays_valid_with_a_wrong_model_where_the_uncorrected_bo
     """
     spec = SafetySpec(1, Point([-1.0]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-4.0], [1.0]), NormReward((0,)))
     kwargs = dict(dt=0.1, horizon=100, batch_size=None)
-    real = SDEModelEnv(ConstantDrift(-1.0, 1.0), spec, [-1.0], [1.0], seed=1, **kwargs)
-    wrong = SDEModelEnv(ConstantDrift(-2.0, 1.0), spec, [-1.0], [1.0], seed=0, **kwargs)
+    real = SDEModelEnv(BrownianMotionWithDrift(-1.0, 1.0), spec, [-1.0], [1.0], seed=1, **kwargs)
+    wrong = SDEModelEnv(BrownianMotionWithDrift(-2.0, 1.0), spec, [-1.0], [1.0], seed=0, **kwargs)
     policy = zero_policy()
     truth_runs = _runs(real, policy, 20_000, seed=2)
     truth = 1.0 - float((truth_runs.get(("next", "cost")).squeeze(-1).amax(-1) > 0).float().mean())
@@ -64,7 +49,7 @@ def test_data_only_bound_stays_valid_with_a_wrong_model_where_the_uncorrected_bo
     assert result.model_error["epsilon"] > 0
     assert 0 < result.bound <= truth         # corrected: valid, and not vacuous here
     # the same barrier under the right model: a smaller correction
-    right = SDEModelEnv(ConstantDrift(-1.0, 1.0), spec, [-1.0], [1.0], seed=0, **kwargs)
+    right = SDEModelEnv(BrownianMotionWithDrift(-1.0, 1.0), spec, [-1.0], [1.0], seed=0, **kwargs)
     assert model_error_term(barrier, right, held_out).epsilon < result.model_error["epsilon"]
 
 
