@@ -199,6 +199,7 @@ class GridCheck:
     eta_grid: float
     lam_u_grid: float
     increase_max_grid: float
+    worst_state: list[float]
     eta_certified: float
     lam_u_certified: float
     c_certified: float
@@ -237,7 +238,7 @@ def grid_check(
     * ``c_certified = max(0, max (E[B(s') | s] - B(s)) + L_B (1 + L_step) r)`` over the grid of S
       outside Su bounds the per-step increase of the model's step on all of S outside Su.
 
-    From them ``c_martingale_certified`` (Kushner's bound) and ``ville_certified`` (``1 - eta / lam_u``,
+    ``worst_state`` is the grid point of the largest increase. From them ``c_martingale_certified`` (Kushner's bound) and ``ville_certified`` (``1 - eta / lam_u``,
     ``None`` unless ``c_certified T`` is within ``tolerance``). ``holds`` says whether the
     supermartingale condition holds on all of S (``c_certified T <= tolerance``) and, when the sampled
     ``eta`` and ``lam_u`` behind a reported bound are given, whether they survive (``eta_certified <=
@@ -268,12 +269,14 @@ def grid_check(
         eta_grid = float(barrier.value(s0_points.to(device)).max())
         lam_u_grid = float(barrier.value(su_points.to(device)).min()) if su_points.numel() else 1.0
     s_points, s_step = _grid(*[t.cpu() for t in spec.state_box()], per_side)
-    increase_max, lip_step = -math.inf, 0.0
+    increase_max, lip_step, worst = -math.inf, 0.0, [math.nan] * spec.state_dim
     for part in s_points.split(chunk):
         part = part.to(device)
         with torch.no_grad():
             inc, _, outside = supermartingale_increase(barrier.value, model_env, policy, part, expectation)
-            increase_max = max(increase_max, float(masked_max(inc.squeeze(-1), outside)))
+            inc = inc.squeeze(-1).masked_fill(~outside, -math.inf)
+            if outside.any() and float(inc.max()) > increase_max:
+                increase_max, worst = float(inc.max()), part[int(inc.argmax())].tolist()
         lip_step = max(lip_step, _step_lipschitz(model_env, policy, part[outside]))
     radius = lambda step: 0.5 * float(step.norm())  # noqa: E731
     eta_cert = min(1.0, eta_grid + lip_b * radius(s0_step))
@@ -289,6 +292,7 @@ def grid_check(
     return GridCheck(
         points=int(s_points.shape[0] + s0_points.shape[0] + su_points.shape[0]), spacing=[float(v) for v in s_step],
         lipschitz_barrier=lip_b, lipschitz_step=lip_step, eta_grid=eta_grid, lam_u_grid=lam_u_grid, increase_max_grid=increase_max,
+        worst_state=worst,
         eta_certified=eta_cert, lam_u_certified=lam_cert, c_certified=c_cert, horizon=horizon, ville_certified=ville,
         c_martingale_certified=c_martingale_bound(eta_cert, c_cert, horizon, lam_cert), tolerance=tolerance, holds=holds,
     )

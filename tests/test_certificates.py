@@ -97,6 +97,9 @@ def test_grid_check_certifies_bounds_no_sample_beats_and_refuses_other_dimension
         increase, _, outside = loss.increase(spec.sample_state_space(100_000))
         assert float(increase[outside].max()) <= check.c_certified
     assert check.eta_certified >= check.eta_grid and check.lam_u_certified <= check.lam_u_grid
+    worst = torch.tensor([check.worst_state])
+    with torch.no_grad():
+        assert float(loss.increase(worst)[0]) == pytest.approx(check.increase_max_grid, abs=1e-6)
     assert check.holds["supermartingale"] == (check.c_certified * check.horizon <= check.tolerance)
     assert (check.ville_certified is None) == (not check.holds["supermartingale"])
     checked = grid_check(model, policy, barrier, per_side=11, eta=check.eta_grid, lam_u=0.0)
