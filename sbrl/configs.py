@@ -168,6 +168,7 @@ class SoftBarrierNetworks:
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier
     policy_hidden: int = 64
     policy_depth: int = 2
+    policy_features: str = "state"  # state | body_frame (rigid bodies: sbrl.control.BodyFrameFeatures)
     value_hidden: int = 64          # the value of the bootstrapped policy phase (algo.loop.policy_bootstrap)
     value_depth: int = 2
 

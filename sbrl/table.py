@@ -27,7 +27,7 @@ from collections import defaultdict
 from pathlib import Path
 
 SYSTEM_ORDER = ("sde2d", "cartpole", "rocket", "quadrotor")
-ALGO_ORDER = ("soft_barrier", "soft_barrier[known model]", "ppo_lag", "focops", "ppo", "reference")
+ALGO_ORDER = ("soft_barrier", "soft_barrier[ensemble of 5]", "soft_barrier[known model]", "ppo_lag", "focops", "ppo", "reference")
 METRICS = (
     ("s_e", "safe_rate", 100.0, "%"), ("1 - eta", "practical_bound", 100.0, "%"), ("data-only bound", "data_only", 100.0, "%"),
     ("J", "return_mean", 1.0, ""),
@@ -104,14 +104,19 @@ def system_label(run: dict) -> str:
 
 
 def method_label(run: dict) -> str:
-    """The table's name of a run's method: its algorithm, marked when the soft barrier ran on the known model.
+    """The table's name of a run's method: its algorithm, marked when the soft barrier ran on the known model or an ensemble.
 
     Example:
         >>> method_label({"algo": "soft_barrier", "config": {"algo": {"model": "known"}}})
         'soft_barrier[known model]'
+        >>> method_label({"algo": "soft_barrier", "config": {"algo": {"model": "learned", "networks": {"model_members": 5}}}})
+        'soft_barrier[ensemble of 5]'
     """
-    known = run.get("config", {}).get("algo", {}).get("model") == "known"
-    return run["algo"] + ("[known model]" if known else "")
+    algo = run.get("config", {}).get("algo", {})
+    if algo.get("model") == "known":
+        return run["algo"] + "[known model]"
+    members = (algo.get("networks") or {}).get("model_members", 1)
+    return run["algo"] + (f"[ensemble of {members}]" if members > 1 else "")
 
 
 def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {message}", file=sys.stderr)) -> dict:

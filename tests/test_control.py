@@ -69,3 +69,21 @@ def test_the_cartpole_lqr_balances_but_is_unsafe():
 def test_a_system_without_a_reference_controller_is_named():
     with pytest.raises(ValueError, match="no reference controller for system 'wall'"):
         reference_controller(make_system("sde2d"), name="wall")
+
+
+def test_body_frame_features_make_the_rocket_pd_linear_in_the_input():
+    """RocketPD's unclipped thrust is m (-kp R^T r - kd R^T v - |g| R^T g_hat): a linear map of the features."""
+    from sbrl.control import BodyFrameFeatures, RocketPD
+
+    system = make("rocket").system
+    features = BodyFrameFeatures(system)
+    pd = RocketPD(system, kp=0.5, kd=0.5)
+    states = system.safety_spec.sample_state_space(256, torch.Generator().manual_seed(0))
+    states[:, :6] *= 0.1                                        # small enough that the thrust stays inside its bounds
+    x = features(states)
+    g = float(system.gravity.norm())
+    linear = system.mass * (-0.5 * x[:, 13:16] - 0.5 * x[:, 16:19] - g * x[:, 19:22])
+    torch.testing.assert_close(linear, pd(states), atol=1e-4, rtol=1e-4)
+    assert torch.equal(x[:, :13], states)
+    with pytest.raises(TypeError, match="rigid body"):
+        BodyFrameFeatures(make("cartpole").system)

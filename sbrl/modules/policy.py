@@ -52,6 +52,9 @@ class DeterministicPolicy(TensorDictModule):
         action_low, action_high (tensor-like): the action bounds.
         hidden, depth, activation: the MLP (defaults 64, 2, ``nn.ReLU``).
         in_key, out_key (NestedKey): defaults ``"observation"`` and ``"action"``.
+        features (nn.Module, optional): a fixed map of the state the MLP reads instead of the state
+            itself (its ``out_features`` sets the MLP's input size), e.g.
+            :class:`~sbrl.control.BodyFrameFeatures`.
 
     Example:
         >>> from tensordict import TensorDict
@@ -72,8 +75,12 @@ class DeterministicPolicy(TensorDictModule):
         activation: type[nn.Module] = nn.ReLU,
         in_key: NestedKey = "observation",
         out_key: NestedKey = "action",
+        features: nn.Module | None = None,
     ):
-        net = BoundedMLP(state_dim, action_low, action_high, hidden=hidden, depth=depth, activation=activation)
+        inputs = state_dim if features is None else check_positive_int("features.out_features", getattr(features, "out_features", 0))
+        net = BoundedMLP(inputs, action_low, action_high, hidden=hidden, depth=depth, activation=activation)
+        if features is not None:
+            net = nn.Sequential(features, net)
         super().__init__(net, in_keys=[in_key], out_keys=[out_key])
 
     @classmethod

@@ -11,6 +11,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from sbrl.configs import BarrierLossConfig
+from sbrl.control import BodyFrameFeatures
 from sbrl.envs import KnownModelEnv, SDEModelEnv
 from sbrl.certificates import data_only_bound, grid_check
 from sbrl.evaluation import ImaginedEvaluationHook, ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
@@ -124,10 +125,15 @@ class SoftBarrierAlgorithm:
                 "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
             )
         for key, value in algo.networks.items():
-            if key not in ("barrier_pin_unsafe", "model_input_clip"):
+            if key not in ("barrier_pin_unsafe", "model_input_clip", "policy_features"):
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
+        if algo.networks.policy_features not in ("state", "body_frame"):
+            raise ValueError(
+                f"algo.networks.policy_features={algo.networks.policy_features!r} is unknown; choose state (the raw state) "
+                "or body_frame (rigid bodies: position, velocity and gravity also in the body frame)."
+            )
         if algo.model not in ("learned", "known"):
             raise ValueError(f"algo.model={algo.model!r} is unknown; choose learned (the neural SDE) or known (the system's own step).")
         if algo.expectation.rule not in ("quadrature", "monte_carlo"):
@@ -167,7 +173,8 @@ class SoftBarrierAlgorithm:
                 member_sampling=algo.loop.model_member_sampling, pessimistic=algo.loop.model_pessimistic,
             )
             model_loss = SDEModelLoss(sde, dt=model_env.dt)
-        policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth).to(device)
+        features = BodyFrameFeatures(system) if net.policy_features == "body_frame" else None
+        policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth, features=features).to(device)
         barrier = SoftBarrier.from_spec(
             real.safety_spec, pin_unsafe=net.barrier_pin_unsafe, hidden=net.barrier_hidden, depth=net.barrier_depth
         ).to(device)
