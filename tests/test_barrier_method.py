@@ -122,6 +122,20 @@ def test_trajectory_eta_reduction_reaches_every_run_and_stays_below_the_max():
         SoftBarrierPolicyLoss(policy, barrier, model, eta_reduction="mean")
 
 
+def test_visited_unsafe_states_join_the_unsafe_term():
+    real, sde, model, policy, barrier = _pieces()
+    inside = real.safety_spec.sample_unsafe(32, torch.Generator().manual_seed(1))
+    fixed = {"unsafe_observation": real.safety_spec.sample_unsafe(64, torch.Generator().manual_seed(2))}
+    visited = TensorDict({"observation": torch.cat((inside, real.safety_spec.sample_initial(32))), **fixed}, [64])
+    terms = {}
+    for flag in (False, True):
+        loss = BarrierLoss(barrier, model, policy, visited_unsafe=flag, seed=0)
+        with torch.no_grad():
+            terms[flag] = float(loss(visited)["loss_unsafe"])
+    expected = -torch.log(barrier.value(torch.cat((fixed["unsafe_observation"], inside)))).mean()
+    assert terms[True] == pytest.approx(float(expected.detach()), rel=1e-5) and terms[True] != terms[False]
+
+
 def test_log_initial_term_pulls_a_saturated_barrier_back_from_one():
     """B = 1 everywhere is a trivial supermartingale; only the log S0 term still has a gradient out of it."""
     real, sde, model, policy, barrier = _pieces()

@@ -64,6 +64,12 @@ class BarrierLoss(KeyedInputs, LossModule):
             ``1 - B``. The log term keeps a gradient where B is small; with the linear term and a
             high lie weight the sigmoid saturates and B collapses to 0 on S0 and Su alike (an
             invalid bound on the closed-form 1-D test).
+        visited_unsafe (bool): the unsafe term also covers the visited states that lie in Su
+            (imagined or replayed states past the boundary), not only the uniform Su samples. Where
+            Su is large (cartpole: x <= -0.75 with every other coordinate free) its uniform samples
+            rarely fall where the policy's runs cross, and the lie term then drives B towards 0 in
+            that part of Su (lam_u of 0.001-0.02 on cartpole with the exact model), so the policy's
+            runs into Su go unpenalised. Default ``False``.
         initial_loss (str): ``"linear"`` (default): ``B`` on S0, the paper's term; ``"log"``:
             ``-log(1 - B)`` (the softplus of the barrier's logit), which equals B where B is small
             but keeps its gradient where the sigmoid saturates at 1: with the linear term a barrier
@@ -125,6 +131,7 @@ class BarrierLoss(KeyedInputs, LossModule):
         num_unsafe: int = 256,
         unsafe_loss: str = "log",
         initial_loss: str = "linear",
+        visited_unsafe: bool = False,
         expectation: GaussianExpectation | None = None,
         seed: int | None = None,
     ):
@@ -153,6 +160,7 @@ class BarrierLoss(KeyedInputs, LossModule):
         if initial_loss not in INITIAL_LOSSES:
             raise ValueError(f"initial_loss={initial_loss!r} is not supported; choose one of {INITIAL_LOSSES}.")
         self.initial_loss = initial_loss
+        self.visited_unsafe = bool(visited_unsafe)
         self.expectation = expectation if expectation is not None else GaussianExpectation()
         self.generator = torch.Generator(device=model_env.device)
         seed_generator(self.generator, seed)
@@ -172,7 +180,10 @@ class BarrierLoss(KeyedInputs, LossModule):
         visited = self.get_states(tensordict, "observation", barrier.state_dim)
         initial = self._samples(tensordict, "initial_observation")
         b_initial = barrier.value(initial)
-        b_unsafe = barrier.value(self._samples(tensordict, "unsafe_observation"))
+        unsafe = self._samples(tensordict, "unsafe_observation")
+        if self.visited_unsafe:
+            unsafe = torch.cat((unsafe, visited[self.model_env.safety_spec.is_unsafe(visited)]))
+        b_unsafe = barrier.value(unsafe)
         # The policy's action and the model's step are constants here: only the barrier learns.
         increase, stderr, outside = supermartingale_increase(
             barrier.value, self.model_env, self.policy, visited, self.expectation, through_step=False
