@@ -114,6 +114,10 @@ def test_early_stopping_ends_the_fit_and_keeps_the_best_weights():
         assert float(loss.nll(heldout).mean()) == pytest.approx(min(result.heldout_nll), rel=1e-5)
     with pytest.raises(ValueError, match="heldout_share"):
         fit_model(loss, rb, steps=1, heldout_share=1.0)
+    from sbrl.trainers.soft_barrier_stepper import PhaseSizes
+
+    with pytest.raises(ValueError, match="model_heldout_share"):  # refused with the config, before any data
+        PhaseSizes(model_heldout_share=1.5)
 
 
 def test_ensemble_loss_scores_the_members_mean_and_checkpoints(tmp_path):

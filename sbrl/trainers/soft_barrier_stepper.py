@@ -12,11 +12,11 @@ from torchrl.trainers import OptimizationStepper
 from sbrl._validation import check_fraction, check_positive_float, check_positive_int
 from sbrl.envs.sets import Box
 from sbrl.objectives.barrier_loss import BarrierLoss
+from sbrl.objectives.common import policy_action
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
 from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.accounting import PhaseClock
-from sbrl.objectives.common import policy_action
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
@@ -108,6 +108,8 @@ class PhaseSizes:
         for name in ("model_lr", "barrier_lr", "policy_lr", "policy_grad_clip", "value_lr"):
             check_positive_float(name, getattr(self, name))
         check_fraction("model_lr_decay", self.model_lr_decay)
+        if not (isinstance(self.model_heldout_share, (int, float)) and 0 <= self.model_heldout_share < 1):
+            raise ValueError(f"model_heldout_share={self.model_heldout_share!r} is invalid: expected a number in [0, 1) (0: no early stopping).")
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
             raise ValueError(f"model_region_margin={self.model_region_margin!r} is invalid: expected a number >= 0.")
         for name, choices in (
