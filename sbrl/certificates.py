@@ -33,10 +33,9 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from sbrl._validation import check_positive_int
-from sbrl.evaluation import c_martingale_bound
+from sbrl.evaluation import c_martingale_bound, sampled_conditions
 from sbrl.modules.expectation import GaussianExpectation
 from sbrl.objectives.common import masked_max, policy_action, supermartingale_increase
-from sbrl.trainers.barrier_phase import imagined_states
 
 
 @dataclass
@@ -149,14 +148,9 @@ def data_only_bound(
     episodes = check_positive_int("episodes", episodes)
     if heldout_runs.ndim != 2:
         raise ValueError(f"heldout_runs must be real trajectories of shape (episodes, T), got batch shape {tuple(heldout_runs.shape)}.")
-    spec = model_env.safety_spec
-    generator = torch.Generator(device=model_env.device).manual_seed(seed)
     expectation = expectation or GaussianExpectation()
-    lam_u = float(barrier.value(spec.sample_unsafe(8192, generator)).min())
-    eta = float(barrier.value(spec.sample_initial(8192, generator)).max())
-    states = imagined_states(model_env.with_safety_spec(spec, seed=seed), policy, episodes)  # a copy with its own generator
-    increase, _, outside = supermartingale_increase(barrier.value, model_env, policy, states, expectation)
-    c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
+    # a copy of the model env with its own generator, so the imagined states depend on the seed only
+    lam_u, eta, c, _, _ = sampled_conditions(barrier, model_env.with_safety_spec(model_env.safety_spec, seed=seed), policy, episodes, seed, expectation)
     error = model_error_term(barrier, model_env, heldout_runs, expectation, confidence, mask=alive_mask(heldout_runs))
     horizon = int(model_env.horizon)
     bound = c_martingale_bound(eta, c + error.epsilon, horizon, lam_u)

@@ -22,6 +22,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import torch
 from torchrl.envs import TransformedEnv
@@ -31,7 +32,7 @@ from torchrl.trainers import TrainerHookBase
 from sbrl._validation import check_positive_int
 from sbrl.envs.safe_control_env import SafeControlEnv
 from sbrl.objectives.barrier_loss import BarrierLoss
-from sbrl.objectives.common import masked_max
+from sbrl.objectives.common import masked_max, supermartingale_increase
 from sbrl.stats import clopper_pearson
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
@@ -196,6 +197,36 @@ class PracticalBound:
         return asdict(self)
 
 
+class SampledConditions(NamedTuple):
+    """The barrier's conditions at sampled states (:func:`sampled_conditions`), the imagined states and the generator after the S0 / Su draws."""
+
+    lam_u: float
+    eta: float
+    c: float
+    states: torch.Tensor
+    generator: torch.Generator
+
+
+@torch.no_grad()
+def sampled_conditions(barrier, model_env, policy, episodes: int, seed: int, expectation, samples: int = 8192) -> SampledConditions:
+    """``lam_u`` (min B on ``samples`` Su samples), ``eta`` (max B on ``samples`` S0 samples) and ``c``.
+
+    ``c`` is the largest increase of E[B] outside Su (at least 0) under ``model_env``'s step, at the
+    states of ``episodes`` imagined rollouts of ``policy`` drawn with ``model_env``'s own generator;
+    the S0 / Su samples come from a generator seeded with ``seed``, returned for further draws. The
+    bounds of :func:`practical_lower_bound` and :func:`sbrl.certificates.data_only_bound` read
+    these numbers.
+    """
+    spec = model_env.safety_spec
+    generator = torch.Generator(device=model_env.device).manual_seed(seed)
+    lam_u = float(barrier.value(spec.sample_unsafe(samples, generator)).min())
+    eta = float(barrier.value(spec.sample_initial(samples, generator)).max())
+    states = imagined_states(model_env, policy, episodes)
+    increase, _, outside = supermartingale_increase(barrier.value, model_env, policy, states, expectation)
+    c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
+    return SampledConditions(lam_u, eta, c, states, generator)
+
+
 def practical_lower_bound(
     env: SafeControlEnv,
     model_env,
@@ -243,15 +274,11 @@ def practical_lower_bound(
     sampler = visited_state_sampler(enlarged, policy, batch_size, state_space_share=state_space_share)
     fit_barrier(loss, sampler, steps, lr=lr, progress=progress)
     spec = enlarged.safety_spec
-    generator = torch.Generator(device=enlarged.device).manual_seed(seed)
+    sampled = sampled_conditions(retrained, enlarged, policy, episodes, seed, loss.expectation)
+    lam_u, eta, c = sampled.lam_u, sampled.eta, sampled.c
     with torch.no_grad():
-        lam_u = float(retrained.value(spec.sample_unsafe(8192, generator)).min())
-        eta = float(retrained.value(spec.sample_initial(8192, generator)).max())
-        states = imagined_states(enlarged, policy, episodes)
-        max_imagined = float(retrained.value(states).max())
-        increase, _, outside = loss.increase(states)
-        c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
-        s0_meets_unsafe = bool(spec.is_unsafe(spec.sample_initial(8192, generator)).any())
+        max_imagined = float(retrained.value(sampled.states).max())
+        s0_meets_unsafe = bool(spec.is_unsafe(spec.sample_initial(8192, sampled.generator)).any())
     horizon = int(enlarged.horizon)
     conditions = {}
     ville = max(0.0, 1.0 - eta / lam_u)

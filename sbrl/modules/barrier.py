@@ -150,6 +150,10 @@ class SoftBarrier(TensorDictModule):
         check_last_dim("barrier input", state, self.state_dim)
         return self.module.logit(state)
 
+    def neg_log_complement(self, state: torch.Tensor) -> torch.Tensor:
+        """``-log(1 - B) = softplus(z)`` from the logit, ``(*batch, 1)``: equal to B where B is small, with a gradient where B saturates at 1 (the pin on Su is not applied)."""
+        return torch.nn.functional.softplus(self.logit(state))
+
     def value(self, state: torch.Tensor) -> torch.Tensor:
         """``B(state)`` of shape ``(*batch, 1)`` from a ``(*batch, state_dim)`` tensor."""
         check_last_dim("barrier input", state, self.state_dim)

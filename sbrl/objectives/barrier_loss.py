@@ -211,7 +211,7 @@ class BarrierLoss(KeyedInputs, LossModule):
     def _initial_term(self, b_initial: torch.Tensor, initial: torch.Tensor) -> torch.Tensor:
         if self.initial_loss == "linear":
             return b_initial.mean()
-        return torch.nn.functional.softplus(self.barrier.logit(initial)).mean()
+        return self.barrier.neg_log_complement(initial).mean()
 
     def _unsafe_term(self, b_unsafe: torch.Tensor) -> torch.Tensor:
         if self.unsafe_loss == "linear":

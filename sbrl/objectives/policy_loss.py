@@ -28,8 +28,7 @@ def smooth_max(values: torch.Tensor, temperature: float) -> torch.Tensor:
         >>> bool(smooth_max(x, 50.0) <= x.max()), round(float(smooth_max(x, 50.0)), 3)
         (True, 0.9)
     """
-    flat = values.reshape(-1)
-    return (torch.softmax(temperature * flat, 0) * flat).sum()
+    return smooth_max_per_row(values.reshape(1, -1), temperature)[0]
 
 
 def smooth_max_per_row(values: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -200,7 +199,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         return (returns * discount).sum(-1).mean() / discount.sum()
 
     def _eta_term(self, b: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        values = b if self.eta_penalty == "square" else torch.nn.functional.softplus(self.barrier.logit(states))
+        values = b if self.eta_penalty == "square" else self.barrier.neg_log_complement(states)
         if self.eta_reduction == "all":
             top = smooth_max(values, self.temperature)
         else:

@@ -172,17 +172,15 @@ def fit_model(
     if not 0 <= heldout_share < 1:
         raise ValueError(f"heldout_share={heldout_share!r} is invalid: expected a number in [0, 1) (0: no early stopping).")
     patience, eval_every = check_positive_int("patience", patience), check_positive_int("eval_every", eval_every)
-    data = None if state_space is None else transitions_inside(buffer[:], loss, state_space)
-    heldout = None
-    if heldout_share > 0:
-        everything = buffer[:]
-        every = max(2, round(1 / heldout_share))
-        held = torch.arange(everything.shape[0], device=everything.device) % every == 0
-        heldout, train = everything[held], everything[~held]
+    data, heldout = None, None  # data None: batches are sampled from the buffer itself
+    if heldout_share > 0 or state_space is not None:
+        data = buffer[:]
+        if heldout_share > 0:
+            held = torch.arange(data.shape[0], device=data.device) % max(2, round(1 / heldout_share)) == 0
+            heldout, data = data[held], data[~held]
         if state_space is not None:
-            heldout, data = transitions_inside(heldout, loss, state_space), transitions_inside(train, loss, state_space)
-        else:
-            data = train
+            data = transitions_inside(data, loss, state_space)
+            heldout = None if heldout is None else transitions_inside(heldout, loss, state_space)
     if refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted)):
         everything: TensorDictBase = buffer[:] if data is None else data
         sde.fit_normalization(

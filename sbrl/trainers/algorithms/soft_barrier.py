@@ -164,10 +164,11 @@ class SoftBarrierAlgorithm:
         if algo.model == "known":
             model_env, model_loss = KnownModelEnv.from_env(real, batch_size=None, device=device, seed=model_seed), None
         else:
-            kind = dict(cls=NeuralSDE) if net.model_members == 1 else dict(cls=NeuralSDEEnsemble, members=net.model_members)
-            sde = kind.pop("cls")(
-                system.state_dim, system.action_dim, hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip, **kind
-            ).to(device)
+            sizes_of = dict(hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip)
+            if net.model_members == 1:
+                sde = NeuralSDE(system.state_dim, system.action_dim, **sizes_of).to(device)
+            else:
+                sde = NeuralSDEEnsemble(system.state_dim, system.action_dim, members=net.model_members, **sizes_of).to(device)
             model_env = SDEModelEnv.from_env(
                 real, sde, batch_size=None, device=device, seed=model_seed,
                 member_sampling=algo.loop.model_member_sampling, pessimistic=algo.loop.model_pessimistic,
