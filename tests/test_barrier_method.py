@@ -152,6 +152,30 @@ def test_log_initial_term_pulls_a_saturated_barrier_back_from_one():
         BarrierLoss(barrier, model, policy, initial_loss="square")
 
 
+def test_state_space_term_is_zero_inside_s_and_pulls_runs_back_into_it():
+    """S = [-3, 3]^2: runs that stay inside cost nothing; a run started beyond s1 = 3 is pushed back towards S."""
+    real, sde, model, policy, barrier = _pieces()
+    loss = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1, state_space_weight=2.0)
+    inside = torch.zeros(8, 2)
+    outside = torch.tensor([[4.5, 0.0]]).expand(8, 2).clone().requires_grad_(True)
+    assert float(loss(TensorDict({"observation": inside}, [8]))["loss_state_space"]) == 0.0
+    out = loss(TensorDict({"observation": outside}, [8]))
+    # the start states (1.5 / 3 = half a half-width beyond S) and the next states both count: 2 (0.5 + (~0.5)) / 2
+    assert 0.9 < float(out["loss_state_space"]) < 1.1
+    (grad,) = torch.autograd.grad(out["loss_state_space"], outside)
+    assert bool((grad[:, 0] > 0).all())   # descending the term moves s1 back towards 3
+    off = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1)
+    assert float(off(TensorDict({"observation": outside.detach()}, [8]))["loss_state_space"]) == 0.0
+    near_face = torch.tensor([[2.7, 0.0]]).expand(8, 2)   # inside S, within a fifth of the half-width of its face
+    kept_off = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1, state_space_weight=2.0, state_space_margin=0.2)
+    assert float(loss(TensorDict({"observation": near_face}, [8]))["loss_state_space"].detach()) == 0.0
+    assert float(kept_off(TensorDict({"observation": near_face}, [8]))["loss_state_space"].detach()) > 0.0
+    with pytest.raises(ValueError, match="state_space_weight"):
+        SoftBarrierPolicyLoss(policy, barrier, model, state_space_weight=-1.0)
+    with pytest.raises(ValueError, match="state_space_margin"):
+        SoftBarrierPolicyLoss(policy, barrier, model, state_space_margin=1.0)
+
+
 def test_policy_loss_moves_only_the_policy_and_restores_flags():
     real, sde, model, policy, barrier = _pieces()
     sde.drift_skip.weight.requires_grad_(False)   # a user's own freeze must survive the loss

@@ -72,10 +72,16 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
       gives no gradient).
     * ``L_lie``: the barrier loss's supermartingale term at the imagined states (detached), whose
       gradient reaches the policy only through its action, i.e. through the model's next states.
+    * ``L_S`` (``state_space_weight``): the mean over the imagined states of the excess beyond the
+      box of S, in half-widths, summed over coordinates (0 inside S; linear, so that its pull does
+      not fade at S's face). The barrier, and so every bound, is only
+      defined on S (its input is clamped to the box): a policy whose runs leave S meets a barrier
+      that reads there what it reads on S's face. On rocket the fastest landings left S's velocity
+      box (speeds to 13 against 10), the barrier read 1 there, and every bound of the exact-model run was 0.
 
     Keys (:meth:`set_keys`): ``observation``: the start states (any batch shape, usually S0 samples).
 
-    Returns ``loss_return``, ``loss_eta``, ``loss_lie`` (their sum is the objective) and the detached
+    Returns ``loss_return``, ``loss_eta``, ``loss_lie``, ``loss_state_space`` (their sum is the objective) and the detached
     ``imagined_return`` (mean undiscounted return), ``eta_traj`` and ``lie_max``.
 
     Args:
@@ -99,6 +105,10 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
             batch (the paper's max B, whose gradient reaches only the few worst states);
             ``"trajectory"``: the mean over trajectories of each one's smooth maximum, so every
             imagined run that nears Su is pushed back (a surrogate: it never exceeds the max).
+        state_space_weight (float >= 0): the weight of ``L_S`` (see above). Default 0 (off).
+        state_space_margin (float in [0, 1)): ``L_S`` starts this share of each half-width inside
+            S's face, so that the runs keep off the face, where the barrier is trained least.
+            Default 0.
 
     Example:
         >>> from sbrl.envs import SDEModelEnv, make
@@ -125,7 +135,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_return", "loss_eta", "loss_lie", "imagined_return", "eta_traj", "lie_max"]
+    out_keys = ["loss_return", "loss_eta", "loss_lie", "loss_state_space", "imagined_return", "eta_traj", "lie_max"]
 
     def __init__(
         self,
@@ -145,6 +155,8 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         value_network=None,
         lmbda: float = 0.95,
         eta_reduction: str = "all",
+        state_space_weight: float = 0.0,
+        state_space_margin: float = 0.0,
     ):
         super().__init__()
         self._set_in_keys()
@@ -176,6 +188,10 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         if eta_reduction not in ETA_REDUCTIONS:
             raise ValueError(f"eta_reduction={eta_reduction!r} is unknown; choose one of {ETA_REDUCTIONS}.")
         self.eta_reduction = eta_reduction
+        self.state_space_weight = check_weight("state_space_weight", state_space_weight)
+        if not 0 <= state_space_margin < 1:
+            raise ValueError(f"state_space_margin={state_space_margin!r} is invalid: expected a share of S's half-widths in [0, 1), e.g. 0.2.")
+        self.state_space_margin = float(state_space_margin)
 
     def effective_horizon(self) -> float:
         """The steps the return sums over: ``horizon``, or with a value network ``min(model horizon, 1 / (1 - gamma))``."""
@@ -206,6 +222,14 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
             top = smooth_max_per_row(values, self.temperature)
         return (top**2 if self.eta_penalty == "square" else top).mean()
 
+    def _state_space_term(self, states: torch.Tensor) -> torch.Tensor:
+        if not self.state_space_weight:
+            return states.new_zeros(())
+        low, high = (x.to(states) for x in self.model_env.safety_spec.state_box())
+        half = ((high - low) / 2).clamp_min(1e-6)
+        excess = torch.relu((states - (low + high) / 2).abs() - (1 - self.state_space_margin) * half) / half
+        return self.state_space_weight * excess.sum(-1).mean()
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         start = self.get_states(tensordict, "observation", self.barrier.state_dim)
         if not bool(torch.isfinite(self.return_scale)):
@@ -227,6 +251,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
                 "loss_return": -discounted / self.return_scale,
                 "loss_eta": self.eta_weight * self._eta_term(b, states),
                 "loss_lie": self.lie_weight * lie,
+                "loss_state_space": self._state_space_term(states),
                 "imagined_return": rewards.detach().sum(-1).mean(),
                 "eta_traj": b.detach().max(),
                 "lie_max": masked_max(increase.detach().squeeze(-1), outside),
