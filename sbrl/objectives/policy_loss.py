@@ -74,15 +74,16 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
       gradient reaches the policy only through its action, i.e. through the model's next states.
     * ``L_S`` (``state_space_weight``): the mean over the imagined states of the excess beyond the
       box of S, in half-widths, summed over coordinates (0 inside S; linear, so that its pull does
-      not fade at S's face). The barrier, and so every bound, is only
-      defined on S (its input is clamped to the box): a policy whose runs leave S meets a barrier
-      that reads there what it reads on S's face. On rocket the fastest landings left S's velocity
-      box (speeds to 13 against 10), the barrier read 1 there, and every bound of the exact-model run was 0.
+      not fade at S's face). The barrier, and so every bound, is only defined on S (its input is
+      clamped to the box): a policy whose runs leave S meets a barrier that reads there what it
+      reads on S's face. On rocket the fastest landings left S's velocity box (speeds to 13 against
+      10), the barrier read 1 there, and every bound of the exact-model run was 0.
 
     Keys (:meth:`set_keys`): ``observation``: the start states (any batch shape, usually S0 samples).
 
-    Returns ``loss_return``, ``loss_eta``, ``loss_lie``, ``loss_state_space`` (their sum is the objective) and the detached
-    ``imagined_return`` (mean undiscounted return), ``eta_traj`` and ``lie_max``.
+    Returns ``loss_return``, ``loss_eta``, ``loss_lie``, ``loss_state_space`` (their sum is the
+    objective) and the detached ``imagined_return`` (mean undiscounted return), ``eta_traj`` and
+    ``lie_max``.
 
     Args:
         policy: a TensorDict policy ``observation`` -> ``action`` (e.g. :class:`~sbrl.modules.DeterministicPolicy`).
