@@ -122,9 +122,11 @@ class DataOnlyBound:
     horizon: int
     model_error: dict
     vacuous: str | None
+    unseen: float = 0.0
     assumption: str = (
         "Kushner's c-martingale bound with c corrected by the model's one-step error of E[B] on held-out real "
-        "runs of the policy (a one-sided upper confidence bound); needs no simulator"
+        "runs of the policy (a one-sided upper confidence bound), less the unseen allowance of the sampled eta "
+        "and c; needs no simulator"
     )
 
     def as_dict(self) -> dict:
@@ -136,7 +138,7 @@ def data_only_bound(
     model_env, policy, barrier, heldout_runs: TensorDictBase, episodes: int = 200, seed: int = 0,
     expectation: GaussianExpectation | None = None, confidence: float = 0.95,
 ) -> DataOnlyBound:
-    """``1 - (eta + T (c + eps)) / lam_u``: the c-martingale bound of ``barrier`` carried to the real system by ``eps``.
+    """``1 - (eta + T (c + eps)) / lam_u - unseen``: the c-martingale bound of ``barrier`` carried to the real system by ``eps``.
 
     ``eta`` (max B on 8192 S0 samples), ``lam_u`` (min B on 8192 Su samples) and ``c`` (the largest
     increase of E[B] outside Su at the states of ``episodes`` imagined rollouts of ``policy``, at
@@ -144,21 +146,22 @@ def data_only_bound(
     trajectories ``(episodes, T)`` of the same policy that the model was not fitted on (for example
     :func:`~sbrl.evaluation.rollout_policy`), counted until each first entered Su. ``uncorrected``
     is the same bound with ``eps = 0``: it holds for the model, not necessarily for the real system.
+    Both subtract ``unseen`` (:class:`~sbrl.evaluation.SampledConditions`): eta and c are sampled maxima.
     """
     episodes = check_positive_int("episodes", episodes)
     if heldout_runs.ndim != 2:
         raise ValueError(f"heldout_runs must be real trajectories of shape (episodes, T), got batch shape {tuple(heldout_runs.shape)}.")
     expectation = expectation or GaussianExpectation()
     # a copy of the model env with its own generator, so the imagined states depend on the seed only
-    lam_u, eta, c, _, _ = sampled_conditions(barrier, model_env.with_safety_spec(model_env.safety_spec, seed=seed), policy, episodes, seed, expectation)
+    lam_u, eta, c, _, _, unseen = sampled_conditions(barrier, model_env.with_safety_spec(model_env.safety_spec, seed=seed), policy, episodes, seed, expectation)
     error = model_error_term(barrier, model_env, heldout_runs, expectation, confidence, mask=alive_mask(heldout_runs))
     horizon = int(model_env.horizon)
-    bound = c_martingale_bound(eta, c + error.epsilon, horizon, lam_u)
+    bound = c_martingale_bound(eta, c + error.epsilon, horizon, lam_u, unseen)
     vacuous = None
     if bound == 0.0:
-        vacuous = f"eta + T (c + eps) = {eta + horizon * (c + error.epsilon):.3g} >= lam_u = {lam_u:.3g}"
+        vacuous = f"eta + T (c + eps) = {eta + horizon * (c + error.epsilon):.3g} (+ unseen {unseen:.3g}) >= lam_u = {lam_u:.3g}"
     return DataOnlyBound(
-        bound=bound, uncorrected=c_martingale_bound(eta, c, horizon, lam_u), eta=eta, lam_u=lam_u, c=c, horizon=horizon,
+        bound=bound, uncorrected=c_martingale_bound(eta, c, horizon, lam_u, unseen), eta=eta, lam_u=lam_u, c=c, horizon=horizon, unseen=unseen,
         model_error=error.as_dict(), vacuous=vacuous,
     )
 

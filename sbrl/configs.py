@@ -179,7 +179,8 @@ class BoundConfig:
 
     ``model_steps`` first fits the model longer on the run's real data (0: as trained); the
     retraining takes ``steps`` of ``batch_size`` states (a share ``state_space_share`` from S, the
-    rest imagined), pinned to 1 on the enlarged Su with ``pin_unsafe`` (lam_u = 1), with the
+    rest imagined; its learning rate annealed with ``lr_schedule=cosine``, or ``constant``), pinned
+    to 1 on the enlarged Su with ``pin_unsafe`` (lam_u = 1), with the
     :class:`~sbrl.objectives.BarrierLoss` settings of ``algo.barrier`` updated by ``loss``; the
     maximum is taken over ``episodes`` imagined rollouts.
 
@@ -197,6 +198,7 @@ class BoundConfig:
     batch_size: int = 1024
     state_space_share: float = 0.25
     pin_unsafe: bool = True
+    lr_schedule: str = "cosine"
     loss: dict = field(default_factory=lambda: {"lie_weight": 10.0, "adaptive_lie_weight": False})
     heldout_episodes: int = 200
     grid_per_side: int = 201

@@ -33,7 +33,7 @@ from sbrl._validation import check_positive_int
 from sbrl.envs.safe_control_env import SafeControlEnv
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.common import masked_max, supermartingale_increase
-from sbrl.stats import clopper_pearson
+from sbrl.stats import clopper_pearson, unseen_probability
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 
@@ -144,26 +144,33 @@ def model_mismatch(env: SafeControlEnv, model_env, policy, episodes: int = 100, 
     return gap.reshape(-1, gap.shape[-1]).amax(0)
 
 
-def c_martingale_bound(eta: float, c: float, horizon: int, lam_u: float) -> float:
-    """Kushner's finite-horizon bound on the safe probability: ``1 - (eta + c T) / lam_u`` (clipped to [0, 1]).
+def c_martingale_bound(eta: float, c: float, horizon: int, lam_u: float, unseen: float = 0.0) -> float:
+    """Kushner's finite-horizon bound on the safe probability: ``1 - (eta + c T) / lam_u - unseen`` (clipped to [0, 1]).
 
     ``eta`` bounds B on S0, ``c >= 0`` the largest per-step increase of E[B] outside Su, ``lam_u``
-    the smallest B on Su.
+    the smallest B on Su. ``unseen`` is the probability, where eta and c come from samples, that a
+    run starts above eta or visits a state whose increase exceeds c (:attr:`SampledConditions.unseen`):
+    stopping a run there, the bound holds for the rest with the measured numbers.
 
     Example:
         >>> c_martingale_bound(eta=0.01, c=1e-4, horizon=100, lam_u=0.99)
         0.9797979797979798
+        >>> round(c_martingale_bound(eta=0.01, c=1e-4, horizon=100, lam_u=0.99, unseen=0.015), 4)
+        0.9648
     """
     if not lam_u > 0:
         return 0.0
-    return min(1.0, max(0.0, 1.0 - (eta + max(c, 0.0) * horizon) / lam_u))
+    return min(1.0, max(0.0, 1.0 - (eta + max(c, 0.0) * horizon) / lam_u - unseen))
 
 
 BOUND_ASSUMPTIONS = {
     "practical": "the paper's headline: needs the real system run without noise (a simulator) for Delta; "
                  "the barrier is checked at sampled and imagined states only",
-    "ville": "needs B to be a supermartingale outside Su (reported only where the measured c T is within tolerance)",
-    "c_martingale": "Kushner's finite-horizon bound: holds with the measured largest increase c per step",
+    "ville": "needs B to be a supermartingale outside Su (reported only where the measured c T is within tolerance); "
+             "less the unseen allowance",
+    "c_martingale": "Kushner's finite-horizon bound with the measured largest increase c per step, less the unseen "
+                    "allowance: the chance (at 95% confidence) that a run visits a state with a larger increase than "
+                    "the sampled runs showed, or starts where B exceeds the sampled eta",
 }
 
 
@@ -186,6 +193,7 @@ class PracticalBound:
     practical: float
     ville: float | None
     c_martingale: float
+    unseen: float = 0.0
     safe_rate: float | None = None
     valid: dict = field(default_factory=dict)
     conditions: dict = field(default_factory=dict)
@@ -198,22 +206,31 @@ class PracticalBound:
 
 
 class SampledConditions(NamedTuple):
-    """The barrier's conditions at sampled states (:func:`sampled_conditions`), the imagined states and the generator after the S0 / Su draws."""
+    """The barrier's conditions at sampled states (:func:`sampled_conditions`), the imagined states and the generator after the S0 / Su draws.
+
+    ``unseen`` is what the samples cannot see, at the given confidence: the probability that a fresh
+    run visits a state whose increase exceeds ``c`` (``c`` is the largest over ``episodes`` runs),
+    plus that of an S0 state with B above ``eta`` (the largest over ``samples`` draws); see
+    :func:`~sbrl.stats.unseen_probability`.
+    """
 
     lam_u: float
     eta: float
     c: float
     states: torch.Tensor
     generator: torch.Generator
+    unseen: float
 
 
 @torch.no_grad()
-def sampled_conditions(barrier, model_env, policy, episodes: int, seed: int, expectation, samples: int = 8192) -> SampledConditions:
+def sampled_conditions(barrier, model_env, policy, episodes: int, seed: int, expectation, samples: int = 8192,
+                       confidence: float = 0.95) -> SampledConditions:
     """``lam_u`` (min B on ``samples`` Su samples), ``eta`` (max B on ``samples`` S0 samples) and ``c``.
 
     ``c`` is the largest increase of E[B] outside Su (at least 0) under ``model_env``'s step, at the
     states of ``episodes`` imagined rollouts of ``policy`` drawn with ``model_env``'s own generator;
-    the S0 / Su samples come from a generator seeded with ``seed``, returned for further draws. The
+    the S0 / Su samples come from a generator seeded with ``seed``, returned for further draws, and
+    ``unseen`` is the allowance of :class:`SampledConditions` at ``confidence``. The
     bounds of :func:`practical_lower_bound` and :func:`sbrl.certificates.data_only_bound` read
     these numbers.
     """
@@ -224,7 +241,8 @@ def sampled_conditions(barrier, model_env, policy, episodes: int, seed: int, exp
     states = imagined_states(model_env, policy, episodes)
     increase, _, outside = supermartingale_increase(barrier.value, model_env, policy, states, expectation)
     c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
-    return SampledConditions(lam_u, eta, c, states, generator)
+    unseen = unseen_probability(episodes, confidence) + unseen_probability(samples, confidence)
+    return SampledConditions(lam_u, eta, c, states, generator, unseen)
 
 
 def practical_lower_bound(
@@ -243,6 +261,7 @@ def practical_lower_bound(
     state_space_share: float = 0.25,
     progress: bool = False,
     supermartingale_tolerance: float = 1e-3,
+    lr_schedule: str = "cosine",
 ) -> PracticalBound:
     """The paper's practical safety lower bound, with Ville's and the c-martingale bound beside it.
 
@@ -258,12 +277,19 @@ def practical_lower_bound(
     construction, see :class:`~sbrl.modules.SoftBarrier`); ``None`` keeps ``barrier``'s own choice
     (pinned with a fixed lie weight is what ``sbrl-train`` uses: unpinned with the adaptive weight,
     the copy can collapse to B = 1 everywhere, a vacuous bound). ``state_space_share`` is the share
-    of the retraining states drawn from S (the rest are imagined).
+    of the retraining states drawn from S (the rest are imagined); ``lr_schedule`` that of the
+    retraining (:func:`~sbrl.trainers.barrier_phase.fit_barrier`: ``"cosine"`` anneals it, so the
+    barrier that is measured has settled).
 
     No number without its condition: Ville's bound ``1 - eta / lam_u`` is reported only where the
     measured ``c T`` is at most ``supermartingale_tolerance`` (else ``None``, with the reason in
     ``conditions``), and a bound is flagged ``vacuous`` where S0 meets the enlarged Su, max B over the
-    imagined states reaches lam_u, or it is 0.
+    imagined states reaches lam_u, or it is 0. Ville's and the c-martingale bound subtract ``unseen``
+    (:class:`SampledConditions`, 95% confidence): their eta and c are maxima over samples, and a run
+    can start or pass where no sample was (on ``sde2d`` with the true dynamics, a fresh barrier's
+    c-martingale bound read 0.99995 for a policy whose true safe probability is 0.99984: its runs
+    enter Su near step 90, where none of 200 imagined runs went). The practical bound is the paper's
+    and stays as it defines it.
     """
     delta = model_mismatch(env, model_env, policy, seed=seed)
     enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
@@ -272,23 +298,23 @@ def practical_lower_bound(
     retrained = barrier.pinned_to(enlarged.safety_spec.unsafe_set if pin else None)
     loss = BarrierLoss(retrained, enlarged, policy, seed=seed, **(loss_kwargs or {}))
     sampler = visited_state_sampler(enlarged, policy, batch_size, state_space_share=state_space_share)
-    fit_barrier(loss, sampler, steps, lr=lr, progress=progress)
+    fit_barrier(loss, sampler, steps, lr=lr, progress=progress, lr_schedule=lr_schedule)
     spec = enlarged.safety_spec
     sampled = sampled_conditions(retrained, enlarged, policy, episodes, seed, loss.expectation)
-    lam_u, eta, c = sampled.lam_u, sampled.eta, sampled.c
+    lam_u, eta, c, unseen = sampled.lam_u, sampled.eta, sampled.c, sampled.unseen
     with torch.no_grad():
         max_imagined = float(retrained.value(sampled.states).max())
         s0_meets_unsafe = bool(spec.is_unsafe(spec.sample_initial(8192, sampled.generator)).any())
     horizon = int(enlarged.horizon)
     conditions = {}
-    ville = max(0.0, 1.0 - eta / lam_u)
+    ville = max(0.0, 1.0 - eta / lam_u - unseen)
     if c * horizon > supermartingale_tolerance:
         conditions["ville"] = (
             f"null: B is not a supermartingale outside Su at the measured states (c = {c:.3g} per step, "
             f"c T = {c * horizon:.3g} > tolerance {supermartingale_tolerance:.3g})"
         )
         ville = None
-    bounds = dict(practical=max(0.0, 1.0 - max_imagined / lam_u), ville=ville, c_martingale=c_martingale_bound(eta, c, horizon, lam_u))
+    bounds = dict(practical=max(0.0, 1.0 - max_imagined / lam_u), ville=ville, c_martingale=c_martingale_bound(eta, c, horizon, lam_u, unseen))
     vacuous = {}
     for name, value in bounds.items():
         if value is None:
@@ -303,7 +329,7 @@ def practical_lower_bound(
         vacuous[name] = reason
     valid = {} if safe_rate is None else {k: bool(v <= safe_rate) for k, v in bounds.items() if v is not None}
     return PracticalBound(
-        delta=[float(x) for x in delta], lam_u=lam_u, eta=eta, max_imagined=max_imagined, c=c, horizon=horizon,
+        delta=[float(x) for x in delta], lam_u=lam_u, eta=eta, max_imagined=max_imagined, c=c, horizon=horizon, unseen=unseen,
         safe_rate=safe_rate, valid=valid, conditions=conditions, vacuous=vacuous, **bounds,
     )
 

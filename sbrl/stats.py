@@ -72,3 +72,22 @@ def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tu
     # upper: cdf(k | p) = alpha/2, decreasing in p.
     high = 1.0 if k == n else _bisect(lambda p: _binom_cdf(k, n, p), alpha / 2, increasing=False)
     return low, high
+
+
+def unseen_probability(draws: int, confidence: float = 0.95) -> float:
+    """The largest probability of an event that ``draws`` independent draws all missed, at ``confidence``.
+
+    ``1 - (1 - confidence)^(1 / draws)``: the one-sided Clopper–Pearson upper limit for zero
+    successes (about ``3 / draws`` at 95%). The sampled bounds add it for what their samples cannot
+    see: a run that visits a state with a larger increase than the largest one measured, an S0 state
+    with B above the largest one sampled.
+
+    Example:
+        >>> round(unseen_probability(200), 4), round(unseen_probability(8192), 6)
+        (0.0149, 0.000366)
+    """
+    if not (isinstance(draws, int) and draws > 0):
+        raise ValueError(f"draws={draws!r} must be a positive integer (the number of independent samples).")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence={confidence!r} must lie in (0, 1), e.g. 0.95.")
+    return 1.0 - (1.0 - confidence) ** (1.0 / draws)

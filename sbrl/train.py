@@ -205,7 +205,7 @@ def format_summary(metrics: dict) -> str:
         rows += [
             ("1 - eta (practical)", f"{100 * b['practical']:.1f}%  {flag('practical')}  (headline: needs a simulator for Delta)"),
             ("Ville 1 - eta/lam_u", ville),
-            ("c-martingale bound", f"{100 * b['c_martingale']:.1f}%  {flag('c_martingale')}  (c={b['c']:.2g})"),
+            ("c-martingale bound", f"{100 * b['c_martingale']:.1f}%  {flag('c_martingale')}  (c={b['c']:.2g}, less {b.get('unseen', 0.0):.2g} unseen)"),
             ("Delta", ", ".join(f"{d:.3f}" for d in b["delta"])),
         ]
     if "data_only_bound" in metrics:

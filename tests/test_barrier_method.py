@@ -14,7 +14,7 @@ from sbrl.envs import Ball, Box, ControlSystem, NormReward, Point, Product, Safe
 from sbrl.evaluation import c_martingale_bound, evaluate_policy, practical_lower_bound, summarize_rollout
 from sbrl.modules import BrownianMotionWithDrift, DeterministicPolicy, GaussianExpectation, NeuralSDE, SoftBarrier, gauss_hermite, sigma_points
 from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss, smooth_max
-from sbrl.stats import clopper_pearson
+from sbrl.stats import clopper_pearson, unseen_probability
 
 
 def zero_policy():
@@ -32,7 +32,7 @@ def test_barrier_bound_on_brownian_motion_with_drift_is_valid_and_tight(d, sigma
     barrier = SoftBarrier.from_spec(spec)
     loss = BarrierLoss(barrier, model, zero_policy(), seed=0)
     generator = torch.Generator().manual_seed(0)
-    fit_barrier(loss, lambda step: spec.sample_state_space(256, generator), steps=1500)
+    fit_barrier(loss, lambda step: spec.sample_state_space(256, generator), steps=1500, lr_schedule="cosine")
     with torch.no_grad():
         lam_u = float(barrier.value(spec.sample_unsafe(4096, generator)).min())
         eta = float(barrier.value(torch.tensor([[-d]])))
@@ -302,6 +302,15 @@ def test_c_martingale_bound():
     assert c_martingale_bound(0.0, 0.0, 100, 1.0) == 1.0
     assert c_martingale_bound(0.1, 0.001, 100, 0.5) == pytest.approx(1 - 0.2 / 0.5)
     assert c_martingale_bound(0.9, 0.1, 100, 0.9) == 0.0
+    assert c_martingale_bound(0.1, 0.001, 100, 0.5, unseen=0.015) == pytest.approx(1 - 0.2 / 0.5 - 0.015)
+    # zero events in n draws: the one-sided Clopper-Pearson limit, about 3 / n at 95%
+    assert unseen_probability(200) == pytest.approx(clopper_pearson(0, 200, confidence=0.90)[1])
+    assert unseen_probability(200) == pytest.approx(3 / 200, rel=0.01)
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="draws="):
+            unseen_probability(bad)
+    with pytest.raises(ValueError, match="confidence=1.0"):
+        unseen_probability(200, confidence=1.0)
 
 
 UNSAFE_SETS = {
@@ -435,3 +444,25 @@ class _ConstantDriftSystem(ControlSystem):
 
     def dynamics(self, state, action):
         return torch.full_like(state, self.mu)
+
+
+def test_fit_barrier_anneals_its_rate_and_gives_it_back():
+    real = make("sde2d")
+    model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=8, depth=1), batch_size=None, seed=0)
+    policy = DeterministicPolicy.from_env(real, hidden=8)
+    loss = BarrierLoss(SoftBarrier.from_spec(real.safety_spec, hidden=8, depth=1), model, policy, seed=0)
+    optimizer = torch.optim.Adam(loss.barrier.parameters(), lr=1e-2)
+    seen = []
+
+    def sample(step):
+        seen.append(optimizer.param_groups[0]["lr"])
+        return real.safety_spec.sample_state_space(32)
+
+    fit_barrier(loss, sample, steps=50, optimizer=optimizer, lr_schedule="cosine", final_lr_share=0.01)
+    assert seen[0] == pytest.approx(1e-2) and seen[-1] < 2e-4 and all(a >= b for a, b in zip(seen, seen[1:]))
+    assert optimizer.param_groups[0]["lr"] == 1e-2 and "initial_lr" not in optimizer.param_groups[0]
+    seen.clear()
+    fit_barrier(loss, sample, steps=5, optimizer=optimizer)
+    assert seen == [1e-2] * 5
+    with pytest.raises(ValueError, match="lr_schedule='step' is unknown"):
+        fit_barrier(loss, sample, steps=5, lr_schedule="step")

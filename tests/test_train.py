@@ -181,6 +181,7 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("algo.model=oracle", "algo.model='oracle' is unknown"),
         ("algo.loop.model_data=most", "model_data='most' is unknown"),
         ("algo.bound.state_space_share=2", "algo.bound.state_space_share=2"),
+        ("algo.bound.lr_schedule=linear", r"algo.bound.lr_schedule=.linear. is unknown; choose one of constant, cosine"),
     ],
 )
 def test_impossible_config_is_rejected_before_training(tmp_path, override, message):

@@ -21,7 +21,7 @@ from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
 from sbrl.trainers.algorithms.common import (
     TrainingRun, attach_common_hooks, exploration_policy, finite, make_collector, make_real_env, positive_int, stock_trainer,
 )
-from sbrl.trainers.barrier_phase import imagined_states
+from sbrl.trainers.barrier_phase import LR_SCHEDULES, imagined_states
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.replay import AccumulatingReplay
@@ -57,7 +57,7 @@ class SoftBarrierRun(TrainingRun):
             self.real_env, self.model_env, self.policy, self.barrier, steps=bound_cfg.steps, episodes=bound_cfg.episodes,
             batch_size=bound_cfg.batch_size, seed=derived_seed(cfg.seed, SeedStream.BOUND), safe_rate=evaluation.safe_rate,
             loss_kwargs=dict(self.barrier_loss_kwargs, **bound_cfg.loss), pin_unsafe=bound_cfg.pin_unsafe,
-            state_space_share=bound_cfg.state_space_share,
+            state_space_share=bound_cfg.state_space_share, lr_schedule=bound_cfg.lr_schedule,
         )
         certificates = self.certificates(cfg, bound)
         history = log_history(self.trainer)
@@ -150,6 +150,8 @@ class SoftBarrierAlgorithm:
             value = algo.bound[key]
             if not isinstance(value, int) or value < 0 or (key == "grid_per_side" and value == 1):
                 raise ValueError(f"algo.bound.{key}={value!r} is invalid: expected an integer >= 0 (0: {zero}){' other than 1' if key == 'grid_per_side' else ''}.")
+        if algo.bound.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"algo.bound.lr_schedule={algo.bound.lr_schedule!r} is unknown; choose one of {', '.join(LR_SCHEDULES)}.")
         if not 0 <= algo.bound.state_space_share <= 1:
             raise ValueError(f"algo.bound.state_space_share={algo.bound.state_space_share!r} is invalid: expected a number in [0, 1].")
 

@@ -1,0 +1,85 @@
+"""Known answers for the evaluator's sampled bounds: sde2d with its true dynamics as the model, fresh barriers.
+
+Three linear policies ``a = -(k1 s1 + k2 s2)`` whose safe probability over the 100-step horizon this
+module measures by Monte Carlo with the real system (2e5 paths each): one near 0.9998 (its few
+unsafe runs enter Su near step 90, on the closed loop's slow orbit), one near 0.95 (every unsafe run
+enters Su between steps 11 and 30) and one almost always unsafe. The model env is
+:class:`~sbrl.envs.KnownModelEnv` (Delta = 0), the barrier a fresh pinned one, retrained by
+:func:`~sbrl.evaluation.practical_lower_bound` with ``sbrl-train``'s bound settings (lie weight 10,
+fixed) for 500 steps of 512 states.
+
+What is pinned: no certificate (Ville's, the c-martingale bound) lies above the truth, for any of the
+three; on the near-certain policy the c-martingale bound is within 0.1 of the truth; on the unsafe
+one it is at most 0.01. Not pinned, because it is not met: within 0.1 of the truth on the 0.95
+policy (the fresh barrier reads B ~ 1e-4 just outside Su's left face, where the next step enters Su
+with probability 0.5 to 0.95, so c is near 1 and the bound 0). The paper's practical bound
+(1 - max B over 200 imagined runs) is not a certificate and is not tested against the truth here:
+on the near-certain policy it reads above it.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+from sbrl.control import LinearFeedback
+from sbrl.envs import KnownModelEnv, make
+from sbrl.evaluation import practical_lower_bound
+from sbrl.modules import SoftBarrier
+from sbrl.modules.expectation import GaussianExpectation
+
+NEAR_CERTAIN, NEAR_095, UNSAFE = (1.0, 0.0), (1.0, 2.0), (1.0, 1.0)
+
+
+def linear_policy(system, gain) -> TensorDictModule:
+    module = LinearFeedback([gain], [0.0, 0.0], [0.0], system.action_low, system.action_high)
+    return TensorDictModule(module, in_keys=["observation"], out_keys=["action"])
+
+
+@torch.no_grad()
+def true_safe_probability(system, gain, paths: int = 200_000, seed: int = 123) -> float:
+    """Share of ``paths`` real runs from S0 that never enter Su within the horizon."""
+    generator = torch.Generator().manual_seed(seed)
+    spec, policy = system.safety_spec, linear_policy(system, gain).module
+    state = spec.sample_initial(paths, generator)
+    unsafe = spec.is_unsafe(state)
+    for _ in range(system.horizon):
+        state = system.step(state, policy(state), generator=generator)
+        unsafe |= spec.is_unsafe(state)
+    return 1.0 - float(unsafe.float().mean())
+
+
+@pytest.fixture(scope="module")
+def real():
+    return make("sde2d")
+
+
+@pytest.fixture(scope="module")
+def truths(real):
+    return {gain: true_safe_probability(real.system, gain) for gain in (NEAR_CERTAIN, NEAR_095, UNSAFE)}
+
+
+def test_the_known_answers_are_what_the_module_says(truths):
+    assert 0.9995 < truths[NEAR_CERTAIN] < 1.0
+    assert 0.94 < truths[NEAR_095] < 0.96
+    assert truths[UNSAFE] < 0.001
+
+
+@pytest.mark.parametrize("gain, seed", [(NEAR_CERTAIN, 0), (NEAR_CERTAIN, 1), (NEAR_095, 0), (UNSAFE, 0)])
+def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, seed):
+    torch.manual_seed(seed)
+    barrier = SoftBarrier.from_spec(real.safety_spec, pin_unsafe=True)
+    bound = practical_lower_bound(
+        real, KnownModelEnv.from_env(real, seed=seed), linear_policy(real.system, gain), barrier, steps=500, batch_size=512,
+        seed=seed, loss_kwargs={"lie_weight": 10.0, "adaptive_lie_weight": False, "expectation": GaussianExpectation(max_points=16)},
+    )
+    truth = truths[gain]
+    assert bound.delta == [0.0, 0.0]
+    assert bound.c_martingale <= truth, (bound.c_martingale, truth, bound.c, bound.eta, bound.unseen)
+    if bound.ville is not None:
+        assert bound.ville <= truth
+    if gain == NEAR_CERTAIN:
+        assert bound.c_martingale >= truth - 0.1
+    if gain == UNSAFE:
+        assert bound.c_martingale <= 0.01
