@@ -7,7 +7,7 @@ For each policy u = -k1 s1 - k2 s2 (clipped to the action bounds): the true safe
 --paths real runs (noise on, full horizon), then practical_lower_bound with the known model
 (KnownModelEnv: the system's own step, so Delta is 0), a fresh SoftBarrier.from_spec and
 sbrl-train's bound settings (pinned to 1 on Su, fixed lie weight 10, --steps retraining steps,
-200 imagined rollouts). Beside it, a second fresh barrier trained the same way on the plain Su gives
+200 imagined rollouts, the retraining's rate annealed). Beside it, a second fresh barrier trained the same way on the plain Su gives
 the data-only bound (sbrl.certificates.data_only_bound, eps from 200 held-out real runs) and the
 grid check on a 201 x 201 grid of S. It prints each bound with its validity against the truth (a
 bound above the truth is a false certificate), Ville's condition, the vacuous flags, the grid's
@@ -30,7 +30,12 @@ from sbrl.modules import SoftBarrier
 from sbrl.objectives import BarrierLoss
 from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
 
-POLICIES = {"near 0.999": (7.27, 8.25), "near 0.95": (6.5, 7.0), "unsafe": (8.58, 4.59)}
+POLICIES = {
+    "near 0.999": (7.27, 8.25), "near 0.95": (6.5, 7.0), "unsafe": (8.58, 4.59),
+    # the three of tests/test_known_answer_bounds.py: low gains, so the runs reach Su late (on a slow
+    # orbit, near step 90), early (clipping Su's corner between steps 11 and 30) or almost always
+    "near 0.9998, slow orbit": (1.0, 0.0), "near 0.95, corner": (1.0, 2.0), "unsafe, low gain": (1.0, 1.0),
+}
 
 
 def true_safe_probability(env, policy, paths: int, seed: int, chunk: int = 50_000) -> float:
@@ -48,8 +53,8 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=1000)
     args = parser.parse_args(argv)
     print(f"torch {torch.__version__}, torch.get_num_threads() = {torch.get_num_threads()}, {args.paths} paths, {args.steps} retraining steps")
-    print("| policy | gains | true safe probability | practical | Ville | c-martingale | c | vacuous | data-only | grid: largest increase, holds | seconds |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| policy | gains | true safe probability | practical | Ville | c-martingale | c | unseen | vacuous | data-only | grid: largest increase, holds | seconds |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     env = make("sde2d")
     system = env.system
     for label, (k1, k2) in POLICIES.items():
@@ -64,7 +69,7 @@ def main(argv=None):
         model = KnownModelEnv.from_env(env, batch_size=None, seed=0)
         barrier = SoftBarrier.from_spec(env.safety_spec, pin_unsafe=True)
         loss = BarrierLoss(barrier, model, policy, lie_weight=10.0, adaptive_lie_weight=False, seed=0)
-        fit_barrier(loss, visited_state_sampler(model, policy, 1024, state_space_share=0.25), args.steps)
+        fit_barrier(loss, visited_state_sampler(model, policy, 1024, state_space_share=0.25), args.steps, lr_schedule="cosine")
         data_only = data_only_bound(model, policy, barrier, rollout_policy(env, policy, 200, seed=7), seed=0)
         grid = grid_check(model, policy, barrier, per_side=201)
         seconds = time.perf_counter() - start
@@ -77,7 +82,7 @@ def main(argv=None):
 
         vacuous = "; ".join(f"{k}: {v}" for k, v in bound.vacuous.items() if v) or "-"
         print(f"| {label} | {k1}, {k2} | {truth:.5f} | {shown('practical')} | {shown('ville')} | {shown('c_martingale')} | "
-              f"{bound.c:.3g} | {vacuous} | {data_only.bound:.4f} ({'valid' if data_only.bound <= truth else 'FALSE'}) | "
+              f"{bound.c:.3g} | {bound.unseen:.3g} | {vacuous} | {data_only.bound:.4f} ({'valid' if data_only.bound <= truth else 'FALSE'}) | "
               f"{grid.increase_max_grid:.3g}, {'holds' if grid.holds['supermartingale'] else 'fails'} | {seconds:.0f} |", flush=True)
 
 
