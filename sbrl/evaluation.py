@@ -287,7 +287,7 @@ def practical_lower_bound(
     imagined states reaches lam_u, or it is 0. Ville's and the c-martingale bound subtract ``unseen``
     (:class:`SampledConditions`, 95% confidence): their eta and c are maxima over samples, and a run
     can start or pass where no sample was (on ``sde2d`` with the true dynamics, a fresh barrier's
-    c-martingale bound read 0.99995 for a policy whose true safe probability is 0.99984: its runs
+    c-martingale bound read 0.99987 for a policy whose true safe probability is 0.99984: its runs
     enter Su near step 90, where none of 200 imagined runs went). The practical bound is the paper's
     and stays as it defines it.
     """
