@@ -464,5 +464,11 @@ def test_fit_barrier_anneals_its_rate_and_gives_it_back():
     seen.clear()
     fit_barrier(loss, sample, steps=5, optimizer=optimizer)
     assert seen == [1e-2] * 5
+    # an optimizer under a scheduler of its own: annealed from its current rate, its initial_lr kept
+    torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.5).step()
+    seen.clear()
+    fit_barrier(loss, sample, steps=10, optimizer=optimizer, lr_schedule="cosine")
+    assert seen[0] == pytest.approx(5e-3) and optimizer.param_groups[0]["lr"] == pytest.approx(5e-3)
+    assert optimizer.param_groups[0]["initial_lr"] == 1e-2
     with pytest.raises(ValueError, match="lr_schedule='step' is unknown"):
         fit_barrier(loss, sample, steps=5, lr_schedule="step")

@@ -128,10 +128,13 @@ def fit_barrier(
     final_lr_share = check_fraction("final_lr_share", final_lr_share, low_open=False)
     if optimizer is None:
         optimizer = torch.optim.Adam(loss.barrier.parameters(), lr=lr)
-    rates = [group["lr"] for group in optimizer.param_groups]
+    # the rates (and any scheduler's initial_lr) an optimizer passed in had, given back after the fit
+    saved = [(group["lr"], group.get("initial_lr")) for group in optimizer.param_groups]
     schedule = None
     if lr_schedule == "cosine":
-        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps, eta_min=min(rates) * final_lr_share)
+        for group in optimizer.param_groups:
+            group["initial_lr"] = group["lr"]  # anneal from the current rate, not from another scheduler's start
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps, eta_min=min(r for r, _ in saved) * final_lr_share)
     result = BarrierFitResult()
     guard = DivergenceGuard("barrier loss", "lower the learning rate or the lie weight", explode_factor)
     bar = tqdm(range(steps), desc="barrier", disable=not progress, leave=False, mininterval=1.0)
@@ -143,8 +146,12 @@ def fit_barrier(
             if schedule is not None:
                 schedule.step()
     finally:
-        for group, rate in zip(optimizer.param_groups, rates):
-            group["lr"] = rate
-            group.pop("initial_lr", None)
+        if schedule is not None:
+            for group, (rate, initial) in zip(optimizer.param_groups, saved):
+                group["lr"] = rate
+                if initial is None:
+                    group.pop("initial_lr", None)
+                else:
+                    group["initial_lr"] = initial
     result.last = {k: float(out[k]) for k in out.keys() if not k.startswith("loss_")}
     return result
