@@ -224,8 +224,8 @@ class SoftBarrierAlgoConfig:
 def register_configs() -> None:
     """Store sbrl's configs in Hydra's ``ConfigStore`` beside TorchRL's, and the ``sbrl_mul`` resolver (idempotent).
 
-    ``${sbrl_mul:a,b}`` is the product of two config values (the baselines' batch size is the soft
-    barrier's trajectories per iteration times its iterations).
+    ``${sbrl_mul:a,b}`` is the product of two config values (the baselines' batches: 20 times the
+    soft barrier's iterations).
     """
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf

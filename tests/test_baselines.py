@@ -13,6 +13,7 @@ from sbrl.modules import LagrangeMultiplier, make_gaussian_actor, make_value_net
 from sbrl.objectives import FOCOPSLoss, PPOLagrangianLoss
 from sbrl.objectives.focops import gaussian_kl
 from sbrl.table import main as table_main
+from sbrl.trainers import CMDPStepper, Constraint, PPOSizes
 from sbrl.train import CONFIG_DIR, run_training
 
 # ---- the multiplier ----
@@ -134,6 +135,48 @@ def test_focops_objective_matches_a_hand_computation():
     assert 0 < float((kl > 0.02).float().mean()) < 1
     assert float(out["loss_objective"]) == pytest.approx(float(expected), rel=1e-4)
     assert float(out["kl_clip_fraction"]) == pytest.approx(float((kl > 0.02).float().mean()))
+
+
+def test_the_kl_early_stop_fires_at_its_target_and_none_runs_every_epoch():
+    env = make("sde2d", batch_size=8, seed=0)
+    actor, critic = make_gaussian_actor(env, hidden=8), make_value_network(env, hidden=8)
+    cost_critic = make_value_network(env, hidden=8, out_key="cost_value")
+    with torch.no_grad():
+        batch = env.rollout(20, actor, break_when_any_done=False)
+    epochs = {}
+    for target in (1e-12, None):
+        loss = PPOLagrangianLoss(actor, critic, cost_critic, LagrangeMultiplier(limit=0.0, initial=0.0))
+        sizes = PPOSizes(epochs=4, minibatch_size=64, lr=1e-2, target_kl=target)
+        stepper = CMDPStepper(loss, actor, critic, cost_critic, Constraint(signal="unsafe_margin", limit=0.0), sizes)
+        epochs[target] = float(stepper.step(None, batch)["cmdp/epochs"])
+    assert epochs[1e-12] < 4 and epochs[None] == 4  # (the approximate KL of an epoch can be below 0, so not always 1)
+    with pytest.raises(ValueError, match="target_kl"):
+        PPOSizes(target_kl=-0.1)
+
+
+def test_value_scale_changes_the_critics_units_and_not_the_actors_step():
+    env = make("rocket", batch_size=8, seed=0)
+    with torch.no_grad():
+        batch = env.rollout(10, make_gaussian_actor(env, hidden=8), break_when_any_done=False)
+    out = {}
+    for scale in (1.0, 100.0):
+        torch.manual_seed(0)
+        actor, critic = make_gaussian_actor(env, hidden=8), make_value_network(env, hidden=8)
+        cost_critic = make_value_network(env, hidden=8, out_key="cost_value")
+        with torch.no_grad():  # critics that read 0: the same advantages in any units
+            for net in (critic, cost_critic):
+                last = [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1]
+                last.weight.zero_(), last.bias.zero_()
+        loss = PPOLagrangianLoss(actor, critic, cost_critic, LagrangeMultiplier(limit=0.0, initial=0.5))
+        sizes = PPOSizes(epochs=1, minibatch_size=80, lr=1e-2, max_grad_norm=1e9, target_kl=None, value_scale=scale)
+        stepper = CMDPStepper(loss, actor, critic, cost_critic, Constraint(signal="unsafe_margin", limit=0.0), sizes)
+        stepper.optimizer = torch.optim.SGD(stepper.optimizer.param_groups[0]["params"], lr=1e-2)  # linear in the gradient
+        metrics = stepper.step(None, batch)
+        out[scale] = (torch.cat([p.detach().reshape(-1) for p in actor.parameters()]), float(metrics["cmdp/loss_critic"]))
+    assert torch.allclose(out[1.0][0], out[100.0][0], atol=1e-6)  # the actor's step
+    assert out[1.0][1] == pytest.approx(1e4 * out[100.0][1], rel=1e-4)  # targets 100 times smaller
+    with pytest.raises(ValueError, match="value_scale"):
+        PPOSizes(value_scale=0.0)
 
 
 # ---- runs through sbrl-train ----

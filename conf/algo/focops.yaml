@@ -1,7 +1,7 @@
 # FOCOPS* (Zhang et al. 2020, the paper's safety-oriented variant): the reference code's defaults.
 name: focops
-num_envs: ${sbrl_mul:${env.real.batch_size},${env.iterations}}  # a batch = all the real trajectories the soft barrier uses
-iterations: 20              # batches: 20x the soft barrier's real env steps on the same system
+num_envs: ${env.real.batch_size}   # parallel envs: a batch is one soft-barrier iteration's real trajectories
+iterations: ${sbrl_mul:20,${env.iterations}}  # batches: 20x the soft barrier's real env steps on the same system
 
 constraint:
   signal: unsafe_margin
@@ -21,12 +21,13 @@ loss:                       # sbrl.objectives.FOCOPSLoss
 
 ppo:
   epochs: 10
-  minibatch_size: 4096
-  lr: 3.0e-4
+  minibatch_size: 256
+  lr: 1.0e-3
   max_grad_norm: 0.5
-  target_kl: 0.02
+  target_kl: null           # KL early stop (null: every epoch runs)
   gamma: 0.99
   gae_lambda: 0.95
+  value_scale: 1.0          # the critics learn returns / value_scale (advantages are put back in the signals' units)
 
 networks:
   hidden: 64

@@ -1,7 +1,9 @@
-# PPO-Lagrangian (section 6 of the method spec): OmniSafe's PPOLag defaults, the paper's constraint.
+# PPO-Lagrangian (section 6 of the method spec): OmniSafe's PPOLag defaults, the paper's constraint, except
+# the batch structure (64 envs x many iterations), minibatch 256, lr 1e-3 and no KL stop: at OmniSafe's
+# minibatch 4096 / lr 3e-4 even unconstrained PPO never balances the cartpole (results/experiments/ppo_cartpole_*).
 name: ppo_lag
-num_envs: ${sbrl_mul:${env.real.batch_size},${env.iterations}}  # a batch = all the real trajectories the soft barrier uses
-iterations: 20              # batches: 20x the soft barrier's real env steps on the same system
+num_envs: ${env.real.batch_size}   # parallel envs: a batch is one soft-barrier iteration's real trajectories
+iterations: ${sbrl_mul:20,${env.iterations}}  # batches: 20x the soft barrier's real env steps on the same system
 
 constraint:                 # sbrl.trainers.cmdp_stepper.Constraint
   signal: unsafe_margin     # the signed cost (safe when < 0); or cost (the 0/1 indicator)
@@ -20,12 +22,13 @@ loss:                       # sbrl.objectives.PPOLagrangianLoss
 
 ppo:                        # sbrl.trainers.cmdp_stepper.PPOSizes
   epochs: 10
-  minibatch_size: 4096
-  lr: 3.0e-4
+  minibatch_size: 256
+  lr: 1.0e-3
   max_grad_norm: 0.5
-  target_kl: 0.02           # KL early stop
+  target_kl: null           # KL early stop (null: every epoch runs); results/experiments/ppo_cartpole_*
   gamma: 0.99
   gae_lambda: 0.95
+  value_scale: 1.0          # the critics learn returns / value_scale (advantages are put back in the signals' units)
 
 networks:                   # actor (TanhNormal) and both critics
   hidden: 64

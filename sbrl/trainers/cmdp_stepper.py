@@ -41,20 +41,25 @@ class Constraint:
 
 @dataclass
 class PPOSizes:
-    """The on-policy update's sizes: ``epochs`` passes over each batch in minibatches, Adam, KL early stop."""
+    """The on-policy update's sizes: ``epochs`` passes over each batch in minibatches, Adam, KL early stop.
+
+    ``target_kl=None`` switches the early stop off (every epoch runs): the default of ``algo=ppo``,
+    ``ppo_lag`` and ``focops``, with which PPO balances the cartpole (``results/experiments/ppo_cartpole_*``).
+    """
 
     epochs: int = 10
     minibatch_size: int = 4096
     lr: float = 3e-4
     max_grad_norm: float = 0.5
-    target_kl: float = 0.02
+    target_kl: float | None = 0.02
     gamma: float = 0.99
     gae_lambda: float = 0.95
+    value_scale: float = 1.0
 
     def __post_init__(self):
         check_positive_int("epochs", self.epochs)
         check_positive_int("minibatch_size", self.minibatch_size)
-        for name in ("lr", "max_grad_norm", "target_kl"):
+        for name in ("lr", "max_grad_norm", "value_scale") + (("target_kl",) if self.target_kl is not None else ()):
             check_positive_float(name, getattr(self, name))
         check_fraction("gamma", self.gamma)
         check_fraction("gae_lambda", self.gae_lambda)
@@ -68,7 +73,7 @@ class CMDPStepper(OptimizationStepper):
     ``GAE`` keys remapped, the cost GAE on the constraint's signal; (2) updates the multiplier from
     the batch's measured constraint value against its limit; (3) stores the old policy (FOCOPS);
     (4) runs ``epochs`` passes of minibatch Adam steps on the loss, stopping early when the mean
-    approximate KL to the batch's policy exceeds ``target_kl``. Its ``state_dict`` carries the
+    approximate KL to the batch's policy exceeds ``target_kl`` (unless it is ``None``). Its ``state_dict`` carries the
     loss (networks and multiplier), the optimiser and the iteration.
 
     Args:
@@ -102,10 +107,13 @@ class CMDPStepper(OptimizationStepper):
         generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, SeedStream.MINIBATCH_ORDER))
         batch = batch.clone()
         measured = self.constraint.measure(batch)
-        batch.set(("next", "constraint_signal"), batch.get(("next", self.constraint.signal)))
+        batch.set(("next", "constraint_signal"), batch.get(("next", self.constraint.signal)) / s.value_scale)
+        batch.set(("next", "reward"), batch.get(("next", "reward")) / s.value_scale)
         with torch.no_grad():
             self.reward_gae(batch)
             self.cost_gae(batch)
+            for key in ("advantage", "cost_advantage"):  # back in the signals' units (the critics' stay scaled)
+                batch.set(key, batch.get(key) * s.value_scale)
             if isinstance(self.loss, FOCOPSLoss):
                 old = self.actor.module[0](batch.select(*self.actor.module[0].in_keys).copy())
                 batch.set("old_loc", old.get("loc"))
@@ -127,7 +135,7 @@ class CMDPStepper(OptimizationStepper):
                 kls.append(float(out.get(kl_key)) if kl_key in out.keys() else 0.0)
                 last = out
             epochs_done = epoch + 1
-            if sum(kls) / len(kls) > s.target_kl:
+            if s.target_kl is not None and sum(kls) / len(kls) > s.target_kl:
                 break
         self.iteration += 1
         metrics = {f"cmdp/{k}": float(last.get(k).detach()) for k in last.keys()}
