@@ -13,7 +13,7 @@ from sbrl.modules import LagrangeMultiplier, make_gaussian_actor, make_value_net
 from sbrl.objectives import FOCOPSLoss, PPOLagrangianLoss
 from sbrl.objectives.focops import gaussian_kl
 from sbrl.table import main as table_main
-from sbrl.trainers import CMDPStepper, Constraint, PPOSizes
+from sbrl.trainers import CMDPStepper, Constraint, PPOSizes, TrainingDivergedError
 from sbrl.train import CONFIG_DIR, run_training
 
 # ---- the multiplier ----
@@ -177,6 +177,38 @@ def test_value_scale_changes_the_critics_units_and_not_the_actors_step():
     assert out[1.0][1] == pytest.approx(1e4 * out[100.0][1], rel=1e-4)  # targets 100 times smaller
     with pytest.raises(ValueError, match="value_scale"):
         PPOSizes(value_scale=0.0)
+
+
+class ScaledLoss(PPOLagrangianLoss):
+    """PPO-L's loss with its terms multiplied by the next factor of ``factors`` at every call."""
+
+    def forward(self, td):
+        out = super().forward(td)
+        factor = self.factors.pop(0)
+        for key in [k for k in out.keys() if k.startswith("loss_")]:
+            out.set(key, out.get(key) * factor)
+        return out
+
+
+def test_the_divergence_guard_compares_with_the_runs_first_loss_and_stops_on_nan():
+    env = make("sde2d", batch_size=4, seed=0)
+    actor, critic = make_gaussian_actor(env, hidden=8), make_value_network(env, hidden=8)
+    cost_critic = make_value_network(env, hidden=8, out_key="cost_value")
+    with torch.no_grad():
+        batch = env.rollout(16, actor, break_when_any_done=False)
+    loss = ScaledLoss(actor, critic, cost_critic, LagrangeMultiplier(limit=0.0, initial=0.0))
+    sizes = PPOSizes(epochs=1, minibatch_size=32, lr=1e-4, target_kl=None)  # 2 minibatches an update
+    stepper = CMDPStepper(loss, actor, critic, cost_critic, Constraint(signal="unsafe_margin", limit=0.0), sizes)
+    loss.factors = [1.0, 1.0]
+    stepper.step(None, batch)
+    first = stepper.guard.first
+    # a batch whose first minibatch is 1e-6 times smaller than its second: a spread, not a divergence
+    loss.factors = [1e-6, 10.0]
+    stepper.step(None, batch)
+    assert stepper.guard.first == first and stepper.state_dict()["guard_first"] == first
+    loss.factors = [1.0, float("nan")]
+    with pytest.raises(TrainingDivergedError, match="baseline loss diverged at step 2: nan"):
+        stepper.step(None, batch)
 
 
 # ---- runs through sbrl-train ----

@@ -73,7 +73,9 @@ class CMDPStepper(OptimizationStepper):
     ``GAE`` keys remapped, the cost GAE on the constraint's signal; (2) updates the multiplier from
     the batch's measured constraint value against its limit; (3) stores the old policy (FOCOPS);
     (4) runs ``epochs`` passes of minibatch Adam steps on the loss, stopping early when the mean
-    approximate KL to the batch's policy exceeds ``target_kl`` (unless it is ``None``). Its ``state_dict`` carries the
+    approximate KL to the batch's policy exceeds ``target_kl`` (unless it is ``None``); a minibatch loss
+    that is not finite or above 1000 times the run's first (plus 1000) stops the run
+    (:class:`~sbrl.trainers.common.DivergenceGuard`). Its ``state_dict`` carries the
     loss (networks and multiplier), the optimiser and the iteration.
 
     Args:
@@ -97,6 +99,9 @@ class CMDPStepper(OptimizationStepper):
         self.optimizer = torch.optim.Adam(params, lr=s.lr)
         self.iteration = 0
         self.clock = PhaseClock() if clock is None else clock
+        # one guard for the run: a minibatch's loss is compared with the run's first, not with its own
+        # batch's first minibatch (at minibatch 256 one batch's losses spread over three decades on cartpole)
+        self.guard = DivergenceGuard("baseline loss", "lower algo.ppo.lr")
 
     def step(self, trainer, batch: TensorDictBase) -> TensorDict:
         """One update on the collected ``batch`` (its wall time summed as ``update`` on the clock)."""
@@ -121,7 +126,6 @@ class CMDPStepper(OptimizationStepper):
         lam = self.loss.multiplier.update(measured)
         flat = batch.reshape(-1)
         n = flat.numel()
-        guard = DivergenceGuard("baseline loss", "lower algo.ppo.lr")
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         kl_key = "kl" if isinstance(self.loss, FOCOPSLoss) else "kl_approx"
         epochs_done, last = 0, None
@@ -131,7 +135,7 @@ class CMDPStepper(OptimizationStepper):
             for start in range(0, n, s.minibatch_size):
                 mini = flat[order[start:start + s.minibatch_size].to(flat.device)]
                 out = self.loss(mini)
-                guarded_step(self.optimizer, total_loss(out), guard, epoch, clip=(params, s.max_grad_norm))
+                guarded_step(self.optimizer, total_loss(out), self.guard, self.iteration, clip=(params, s.max_grad_norm))
                 kls.append(float(out.get(kl_key)) if kl_key in out.keys() else 0.0)
                 last = out
             epochs_done = epoch + 1
@@ -145,9 +149,10 @@ class CMDPStepper(OptimizationStepper):
 
     def state_dict(self) -> dict:
         return {"iteration": self.iteration, "loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "sizes": asdict(self.sizes)}
+                "sizes": asdict(self.sizes), "guard_first": self.guard.first}
 
     def load_state_dict(self, state_dict: dict) -> None:
         self.iteration = int(state_dict["iteration"])
         self.loss.load_state_dict(state_dict["loss"])
         self.optimizer.load_state_dict(state_dict["optimizer"])
+        self.guard.first = state_dict.get("guard_first")
