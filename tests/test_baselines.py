@@ -137,17 +137,22 @@ def test_focops_objective_matches_a_hand_computation():
     assert float(out["kl_clip_fraction"]) == pytest.approx(float((kl > 0.02).float().mean()))
 
 
-def test_the_kl_early_stop_fires_at_its_target_and_none_runs_every_epoch():
-    env = make("sde2d", batch_size=8, seed=0)
+def ppo_parts(system, batch_size, steps, loss_class=PPOLagrangianLoss, lam=0.0, **sizes):
+    """A PPO-L stepper of ``sizes`` over a small actor and critics, one rollout of them, and the two critics."""
+    env = make(system, batch_size=batch_size, seed=0)
     actor, critic = make_gaussian_actor(env, hidden=8), make_value_network(env, hidden=8)
     cost_critic = make_value_network(env, hidden=8, out_key="cost_value")
     with torch.no_grad():
-        batch = env.rollout(20, actor, break_when_any_done=False)
+        batch = env.rollout(steps, actor, break_when_any_done=False)
+    loss = loss_class(actor, critic, cost_critic, LagrangeMultiplier(limit=0.0, initial=lam))
+    stepper = CMDPStepper(loss, actor, critic, cost_critic, Constraint(signal="unsafe_margin", limit=0.0), PPOSizes(**sizes))
+    return stepper, batch, (critic, cost_critic)
+
+
+def test_the_kl_early_stop_fires_at_its_target_and_none_runs_every_epoch():
     epochs = {}
     for target in (1e-12, None):
-        loss = PPOLagrangianLoss(actor, critic, cost_critic, LagrangeMultiplier(limit=0.0, initial=0.0))
-        sizes = PPOSizes(epochs=4, minibatch_size=64, lr=1e-2, target_kl=target)
-        stepper = CMDPStepper(loss, actor, critic, cost_critic, Constraint(signal="unsafe_margin", limit=0.0), sizes)
+        stepper, batch, _ = ppo_parts("sde2d", 8, 20, epochs=4, minibatch_size=64, lr=1e-2, target_kl=target)
         epochs[target] = float(stepper.step(None, batch)["cmdp/epochs"])
     assert epochs[1e-12] < 4 and epochs[None] == 4  # (the approximate KL of an epoch can be below 0, so not always 1)
     with pytest.raises(ValueError, match="target_kl"):
@@ -155,21 +160,15 @@ def test_the_kl_early_stop_fires_at_its_target_and_none_runs_every_epoch():
 
 
 def test_value_scale_changes_the_critics_units_and_not_the_actors_step():
-    env = make("rocket", batch_size=8, seed=0)
-    with torch.no_grad():
-        batch = env.rollout(10, make_gaussian_actor(env, hidden=8), break_when_any_done=False)
     out = {}
     for scale in (1.0, 100.0):
         torch.manual_seed(0)
-        actor, critic = make_gaussian_actor(env, hidden=8), make_value_network(env, hidden=8)
-        cost_critic = make_value_network(env, hidden=8, out_key="cost_value")
+        stepper, batch, critics = ppo_parts("rocket", 8, 10, lam=0.5, epochs=1, minibatch_size=80, lr=1e-2, max_grad_norm=1e9, target_kl=None, value_scale=scale)
         with torch.no_grad():  # critics that read 0: the same advantages in any units
-            for net in (critic, cost_critic):
+            for net in critics:
                 last = [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1]
                 last.weight.zero_(), last.bias.zero_()
-        loss = PPOLagrangianLoss(actor, critic, cost_critic, LagrangeMultiplier(limit=0.0, initial=0.5))
-        sizes = PPOSizes(epochs=1, minibatch_size=80, lr=1e-2, max_grad_norm=1e9, target_kl=None, value_scale=scale)
-        stepper = CMDPStepper(loss, actor, critic, cost_critic, Constraint(signal="unsafe_margin", limit=0.0), sizes)
+        actor = stepper.actor
         stepper.optimizer = torch.optim.SGD(stepper.optimizer.param_groups[0]["params"], lr=1e-2)  # linear in the gradient
         metrics = stepper.step(None, batch)
         out[scale] = (torch.cat([p.detach().reshape(-1) for p in actor.parameters()]), float(metrics["cmdp/loss_critic"]))
@@ -191,14 +190,8 @@ class ScaledLoss(PPOLagrangianLoss):
 
 
 def test_the_divergence_guard_compares_with_the_runs_first_loss_and_stops_on_nan():
-    env = make("sde2d", batch_size=4, seed=0)
-    actor, critic = make_gaussian_actor(env, hidden=8), make_value_network(env, hidden=8)
-    cost_critic = make_value_network(env, hidden=8, out_key="cost_value")
-    with torch.no_grad():
-        batch = env.rollout(16, actor, break_when_any_done=False)
-    loss = ScaledLoss(actor, critic, cost_critic, LagrangeMultiplier(limit=0.0, initial=0.0))
-    sizes = PPOSizes(epochs=1, minibatch_size=32, lr=1e-4, target_kl=None)  # 2 minibatches an update
-    stepper = CMDPStepper(loss, actor, critic, cost_critic, Constraint(signal="unsafe_margin", limit=0.0), sizes)
+    stepper, batch, _ = ppo_parts("sde2d", 4, 16, ScaledLoss, epochs=1, minibatch_size=32, lr=1e-4, target_kl=None)  # 2 minibatches
+    loss = stepper.loss
     loss.factors = [1.0, 1.0]
     stepper.step(None, batch)
     first = stepper.guard.first
