@@ -270,3 +270,22 @@ def test_unconstrained_ppo_keeps_its_multiplier_at_zero(tmp_path):
     assert metrics["algo"] == "ppo" and metrics["config"]["algo"]["multiplier"]["rule"] == "fixed"
     state = load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["modules"]["optimization_stepper"]
     assert float(state["loss"]["multiplier.lam"]) == 0.0
+
+
+def test_body_frame_inputs_stay_in_their_box_on_s_and_unknown_inputs_are_rejected(tmp_path):
+    from sbrl.control import BodyFrameFeatures
+    from sbrl.modules import BoxNormalizedMLP
+
+    env = make("rocket", batch_size=4, seed=0)
+    net = BoxNormalizedMLP(*env.safety_spec.state_box(), 1, hidden=8, features=BodyFrameFeatures(env.system))
+    states = env.safety_spec.sample_state_space(4096, generator=torch.Generator().manual_seed(0))
+    normalised = (net.features(states) - net.center) / net.half_width
+    assert normalised.shape == (4096, 22) and float(normalised.abs().max()) <= 1.0 + 1e-5
+    actor = make_gaussian_actor(env, hidden=8, features=BodyFrameFeatures(env.system))
+    assert actor(env.reset())["action"].shape == (4, 3)
+    with pytest.raises(TypeError, match="needs out_features and box"):
+        BoxNormalizedMLP(*env.safety_spec.state_box(), 1, features=torch.nn.Identity())
+    assert baseline_config("algo=ppo", "env=rocket").algo.networks.features == "body_frame"  # conf/tuning/ppo_rocket.yaml
+    with pytest.raises(ValueError, match="algo.networks.features='polar' is unknown"):
+        run_training(baseline_config("algo=ppo", "algo.networks.features=polar"), tmp_path)
+    assert not (tmp_path / "checkpoint.pt").exists()

@@ -33,3 +33,4 @@ networks:
   hidden: 64
   depth: 2
   init_scale: 0.5
+  features: state           # state | body_frame (rigid bodies: sbrl.control.BodyFrameFeatures, read by actor and critics)

@@ -34,3 +34,4 @@ networks:                   # actor (TanhNormal) and both critics
   hidden: 64
   depth: 2
   init_scale: 0.5
+  features: state           # state | body_frame (rigid bodies: sbrl.control.BodyFrameFeatures, read by actor and critics)

@@ -39,6 +39,25 @@ class BodyFrameFeatures(nn.Module):
         self.register_buffer("down", gravity / gravity.norm())
         self.out_features = 13 + 9
 
+    def box(self, low, high) -> tuple[torch.Tensor, torch.Tensor]:
+        """The box the features stay in while the state stays in ``[low, high]`` (13 bounds each).
+
+        The state's own bounds, then for each rotated vector (position, velocity) the ball that
+        holds its box, and ``[-1, 1]`` for gravity's direction: a rotation keeps a vector's norm.
+
+        Example:
+            >>> from sbrl.envs import make
+            >>> low, high = BodyFrameFeatures(make("rocket").system).box(*make("rocket").safety_spec.state_box())
+            >>> low.shape, round(float(high[13]), 2), float(high[19])
+            (torch.Size([22]), 23.45, 1.0)
+        """
+        low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
+        high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
+        check_last_dim("low", low, 13), check_last_dim("high", high, 13)
+        radius = [torch.maximum(low[k : k + 3].abs(), high[k : k + 3].abs()).norm().expand(3) for k in (0, 3)]
+        extra = torch.cat([*radius, torch.ones(3)])
+        return torch.cat([low, -extra]), torch.cat([high, extra])
+
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         check_last_dim("state", state, 13)
         inverse = quat_conjugate(state[..., 6:10])

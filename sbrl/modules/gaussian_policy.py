@@ -11,19 +11,43 @@ from sbrl._validation import check_positive_int
 
 
 class BoxNormalizedMLP(nn.Module):
-    """``MLP((s - center) / half_width)``: an MLP over states normalised by the box of S (buffers)."""
+    """``MLP((x - center) / half_width)`` with ``x = features(s)`` (or ``s``): an MLP over inputs normalised by a known box (buffers).
 
-    def __init__(self, low, high, out_features: int, hidden: int = 64, depth: int = 2, activation: type[nn.Module] = nn.Tanh):
+    Args:
+        low, high (tensor-like): the box of S (:meth:`~sbrl.envs.SafetySpec.state_box`).
+        out_features (int): the output size.
+        hidden, depth, activation: the MLP (defaults 64, 2, ``nn.Tanh``).
+        features (nn.Module, optional): a fixed map of the state (e.g. :class:`~sbrl.control.BodyFrameFeatures`)
+            with ``out_features`` and ``box(low, high) -> (low, high)``, the box its outputs stay in
+            when the state stays in ``[low, high]``; the MLP reads the features normalised by that box.
+
+    Example:
+        >>> net = BoxNormalizedMLP([-2.0, 0.0], [2.0, 10.0], out_features=1, hidden=8)
+        >>> net(torch.tensor([[0.0, 5.0]])).shape, net.center.tolist(), net.half_width.tolist()
+        (torch.Size([1, 1]), [0.0, 5.0], [2.0, 5.0])
+    """
+
+    def __init__(self, low, high, out_features: int, hidden: int = 64, depth: int = 2, activation: type[nn.Module] = nn.Tanh,
+                 features: nn.Module | None = None):
         super().__init__()
         low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
         high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
+        self.features = features
+        if features is not None:
+            if not (hasattr(features, "out_features") and callable(getattr(features, "box", None))):
+                raise TypeError(f"features={type(features).__name__} needs out_features and box(low, high); "
+                                "see sbrl.control.BodyFrameFeatures.")
+            low, high = (torch.as_tensor(b, dtype=torch.float32).reshape(-1) for b in features.box(low, high))
+            if low.numel() != features.out_features:
+                raise ValueError(f"features.box gave {low.numel()} bounds for {features.out_features} features.")
         self.register_buffer("center", (low + high) / 2)
         self.register_buffer("half_width", ((high - low) / 2).clamp_min(1e-3))
         self.mlp = MLP(in_features=low.numel(), out_features=out_features,
                        num_cells=[check_positive_int("hidden", hidden)] * check_positive_int("depth", depth), activation_class=activation)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return self.mlp((state - self.center) / self.half_width)
+        x = state if self.features is None else self.features(state)
+        return self.mlp((x - self.center) / self.half_width)
 
 
 def _bounds(env) -> tuple[torch.Tensor, torch.Tensor]:
@@ -32,12 +56,12 @@ def _bounds(env) -> tuple[torch.Tensor, torch.Tensor]:
     return low.reshape(-1, low.shape[-1])[0], high.reshape(-1, high.shape[-1])[0]
 
 
-def make_gaussian_actor(env, hidden: int = 64, depth: int = 2, init_scale: float = 0.5) -> ProbabilisticActor:
+def make_gaussian_actor(env, hidden: int = 64, depth: int = 2, init_scale: float = 0.5, features: nn.Module | None = None) -> ProbabilisticActor:
     """A TorchRL ``ProbabilisticActor`` with a ``TanhNormal`` inside the action bounds of ``env``.
 
     The log-scale is a state-independent parameter (as in OmniSafe's PPO), started at
     ``log(init_scale)``. In deterministic exploration mode (the evaluator's) the action is the
-    squashed mean.
+    squashed mean. ``features``: what the MLP reads instead of the state (:class:`BoxNormalizedMLP`).
 
     Example:
         >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -51,7 +75,7 @@ def make_gaussian_actor(env, hidden: int = 64, depth: int = 2, init_scale: float
     low, high = _bounds(env)
     state_low, state_high = env.safety_spec.state_box()
     action_dim = low.numel()
-    net = BoxNormalizedMLP(state_low, state_high, action_dim, hidden, depth)
+    net = BoxNormalizedMLP(state_low, state_high, action_dim, hidden, depth, features=features)
     module = TensorDictModule(_LocScale(net, action_dim, init_scale), in_keys=["observation"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
@@ -70,10 +94,10 @@ class _LocScale(nn.Module):
         return loc, self.log_scale.clamp(-5.0, 2.0).exp().expand_as(loc)
 
 
-def make_value_network(env, hidden: int = 64, depth: int = 2, out_key: str = "state_value") -> ValueOperator:
-    """A critic ``observation -> out_key`` (``state_value`` for the reward, ``cost_value`` for the cost)."""
+def make_value_network(env, hidden: int = 64, depth: int = 2, out_key: str = "state_value", features: nn.Module | None = None) -> ValueOperator:
+    """A critic ``observation -> out_key`` (``state_value`` for the reward, ``cost_value`` for the cost; ``features`` as the actor's)."""
     state_low, state_high = env.safety_spec.state_box()
-    return ValueOperator(BoxNormalizedMLP(state_low, state_high, 1, hidden, depth), in_keys=["observation"], out_keys=[out_key])
+    return ValueOperator(BoxNormalizedMLP(state_low, state_high, 1, hidden, depth, features=features), in_keys=["observation"], out_keys=[out_key])
 
 
 __all__ = ["BoxNormalizedMLP", "make_gaussian_actor", "make_value_network"]

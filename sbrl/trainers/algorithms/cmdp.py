@@ -12,7 +12,9 @@ from sbrl.modules.gaussian_policy import make_gaussian_actor, make_value_network
 from sbrl.modules.lagrange import LagrangeMultiplier
 from sbrl.objectives.focops import FOCOPSLoss
 from sbrl.objectives.ppo_lagrangian import PPOLagrangianLoss
-from sbrl.trainers.algorithms.common import TrainingRun, attach_common_hooks, make_collector, make_real_env, positive_int, stock_trainer
+from sbrl.trainers.algorithms.common import (
+    TrainingRun, attach_common_hooks, check_input_features, make_collector, make_input_features, make_real_env, positive_int, stock_trainer,
+)
 from sbrl.trainers.cmdp_stepper import CMDPStepper, Constraint, PPOSizes
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.common import SeedStream, derived_seed
@@ -41,6 +43,7 @@ class CMDPAlgorithm:
         positive_int("algo.num_envs", algo.num_envs)
         for key in ("hidden", "depth"):
             positive_int(f"algo.networks.{key}", algo.networks[key])
+        check_input_features("algo.networks.features", algo.networks.get("features", "state"))
         Constraint(**algo.constraint)
         PPOSizes(**algo.ppo)
         check_kwargs("algo.multiplier", algo.multiplier, LagrangeMultiplier)
@@ -52,9 +55,11 @@ class CMDPAlgorithm:
         torch.manual_seed(derived_seed(cfg.seed, SeedStream.NETWORKS))
         real = make_real_env(cfg, batch_size=algo.num_envs)
         device = real.device
-        actor = make_gaussian_actor(real, algo.networks.hidden, algo.networks.depth, algo.networks.init_scale).to(device)
-        critic = make_value_network(real, algo.networks.hidden, algo.networks.depth).to(device)
-        cost_critic = make_value_network(real, algo.networks.hidden, algo.networks.depth, out_key="cost_value").to(device)
+        nets = algo.networks
+        features = lambda: make_input_features(nets.get("features", "state"), real.system)  # noqa: E731  (one map per network)
+        actor = make_gaussian_actor(real, nets.hidden, nets.depth, nets.init_scale, features=features()).to(device)
+        critic = make_value_network(real, nets.hidden, nets.depth, features=features()).to(device)
+        cost_critic = make_value_network(real, nets.hidden, nets.depth, out_key="cost_value", features=features()).to(device)
         constraint = Constraint(**algo.constraint)
         multiplier = LagrangeMultiplier(limit=constraint.limit, **algo.multiplier)
         loss = LOSSES[algo.name](actor, critic, cost_critic, multiplier, **algo.loss)

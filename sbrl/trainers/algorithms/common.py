@@ -25,6 +25,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.trainers import Trainer, TrainerHookBase, UpdateWeights
 
+from sbrl.control import BodyFrameFeatures
 from sbrl.evaluation import ImaginedEvaluationHook, SafetyEvaluation, SafetyEvaluationHook
 from sbrl.plotting import plot_curves, plot_series, plot_trajectories, save_figure
 from sbrl.trainers.accounting import PhaseClock, TrainingSafetyHook
@@ -38,6 +39,23 @@ def positive_int(path: str, value) -> None:
     """Reject ``value`` at config path ``path`` unless it is an integer >= 1."""
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{path}={value!r} is invalid: expected an integer >= 1; fix it in the config or on the command line ({path}=...).")
+
+
+INPUT_FEATURES = ("state", "body_frame")
+
+
+def check_input_features(path: str, value: str) -> None:
+    """``value`` must name one of :data:`INPUT_FEATURES` (the networks' inputs)."""
+    if value not in INPUT_FEATURES:
+        raise ValueError(
+            f"{path}={value!r} is unknown; choose state (the raw state) "
+            "or body_frame (rigid bodies: position, velocity and gravity also in the body frame)."
+        )
+
+
+def make_input_features(value: str, system):
+    """The networks' input map of ``value``: ``None`` (the raw state) or :class:`~sbrl.control.BodyFrameFeatures` of ``system``."""
+    return BodyFrameFeatures(system) if value == "body_frame" else None
 
 
 def make_real_env(cfg: DictConfig, batch_size=None):

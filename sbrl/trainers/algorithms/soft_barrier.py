@@ -11,7 +11,6 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from sbrl.configs import BarrierLossConfig
-from sbrl.control import BodyFrameFeatures
 from sbrl.envs import KnownModelEnv, SDEModelEnv
 from sbrl.certificates import data_only_bound, grid_check
 from sbrl.evaluation import ImaginedEvaluationHook, ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
@@ -19,7 +18,8 @@ from sbrl.modules import DeterministicPolicy, NeuralSDE, NeuralSDEEnsemble, Soft
 from sbrl.objectives import ImaginedValueLoss, SDEModelLoss
 from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
 from sbrl.trainers.algorithms.common import (
-    TrainingRun, attach_common_hooks, exploration_policy, finite, make_collector, make_real_env, positive_int, stock_trainer,
+    TrainingRun, attach_common_hooks, check_input_features, exploration_policy, finite, make_collector, make_input_features, make_real_env,
+    positive_int, stock_trainer,
 )
 from sbrl.trainers.barrier_phase import LR_SCHEDULES, imagined_states
 from sbrl.trainers.accounting import PhaseClock
@@ -129,11 +129,7 @@ class SoftBarrierAlgorithm:
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
-        if algo.networks.policy_features not in ("state", "body_frame"):
-            raise ValueError(
-                f"algo.networks.policy_features={algo.networks.policy_features!r} is unknown; choose state (the raw state) "
-                "or body_frame (rigid bodies: position, velocity and gravity also in the body frame)."
-            )
+        check_input_features("algo.networks.policy_features", algo.networks.policy_features)
         if algo.model not in ("learned", "known"):
             raise ValueError(f"algo.model={algo.model!r} is unknown; choose learned (the neural SDE) or known (the system's own step).")
         if algo.expectation.rule not in ("quadrature", "monte_carlo"):
@@ -176,7 +172,7 @@ class SoftBarrierAlgorithm:
                 member_sampling=algo.loop.model_member_sampling, pessimistic=algo.loop.model_pessimistic,
             )
             model_loss = SDEModelLoss(sde, dt=model_env.dt)
-        features = BodyFrameFeatures(system) if net.policy_features == "body_frame" else None
+        features = make_input_features(net.policy_features, system)
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth, features=features).to(device)
         barrier = SoftBarrier.from_spec(
             real.safety_spec, pin_unsafe=net.barrier_pin_unsafe, hidden=net.barrier_hidden, depth=net.barrier_depth
