@@ -1,7 +1,5 @@
 # @package _global_
-# rocket: actor and critics read position, velocity and gravity also in the body frame, as the soft
-# barrier's policy does (conf/tuning/soft_barrier_rocket.yaml). With the raw state PPO reaches J -186
-# in 160 batches (-165 in 480), against -126 with these inputs (results/experiments/ppo_rocket*).
-algo:
-  networks:
-    features: body_frame
+# rocket: the body-frame inputs of conf/tuning/ppo_rocket.yaml
+defaults:
+  - ppo_rocket
+  - _self_
