@@ -2,7 +2,7 @@
 
     python benchmarks/train_table.py                                 # sde2d, seeds 0-4
     python benchmarks/train_table.py --systems cartpole rocket quadrotor --seeds 0
-    python benchmarks/train_table.py --algos ppo_lag focops --seeds 0 1 2       # the CMDP baselines
+    python benchmarks/train_table.py --algos ppo ppo_lag focops --seeds 0 1 2   # the baselines
     python benchmarks/train_table.py --report-only --out results/train   # print the table of finished runs
 
 Each run is ``python -m sbrl.train env=<system> seed=<k> hydra.run.dir=<out>/<system>/<algo>/seed<k>``
@@ -65,7 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--systems", nargs="+", default=["sde2d"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
-    parser.add_argument("--algos", nargs="+", default=["soft_barrier"], help="soft_barrier, ppo_lag, focops")
+    parser.add_argument("--algos", nargs="+", default=["soft_barrier"], help="soft_barrier, ppo, ppo_lag, focops, reference")
     parser.add_argument("--out", type=Path, default=Path("results/train"))
     parser.add_argument("--override", action="append", default=[], help="a Hydra override for every run")
     parser.add_argument("--report-only", action="store_true")
