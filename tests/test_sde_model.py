@@ -97,7 +97,7 @@ def test_fits_benchmark_systems_near_the_true_density(name, episodes, length, ma
     _, test = random_policy_transitions(name, episodes, length, seed=1)
     assert 3000 <= train.shape[0] <= 5000
     sde = NeuralSDE(system.state_dim, system.action_dim)
-    history = fit(sde, train, system.dt, steps=4000)
+    history = fit(sde, train, system.dt, steps=2500)
     assert history[-1] < history[0]
     s, a, s2 = test["observation"], system.clip_action(test["action"]), test["next", "observation"]
     noisy = list(system.noisy_dims)
