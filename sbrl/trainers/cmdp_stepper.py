@@ -43,8 +43,9 @@ class Constraint:
 class PPOSizes:
     """The on-policy update's sizes: ``epochs`` passes over each batch in minibatches, Adam, KL early stop.
 
-    ``target_kl=None`` switches the early stop off (every epoch runs): the default of ``algo=ppo``,
-    ``ppo_lag`` and ``focops``, with which PPO balances the cartpole (``results/experiments/ppo_cartpole_*``).
+    ``target_kl=None`` switches the early stop off (every epoch runs): the default of ``algo=ppo``
+    and ``ppo_lag``, with which PPO balances the cartpole (``results/experiments/ppo_cartpole_*``);
+    ``algo=focops`` keeps its stop at 0.02 (without it FOCOPS collapses there).
     """
 
     epochs: int = 10
