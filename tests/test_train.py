@@ -19,12 +19,13 @@ from sbrl.trainers.checkpointing import load_checkpoint
 from sbrl.trainers import TrainingDivergedError
 from sbrl.train import CONFIG_DIR, run_training
 
-# a run of a few seconds: 2 iterations of 8 trajectories, a handful of steps per phase
+# a run of a few seconds: 2 iterations of 8 trajectories, a handful of steps per phase and in the final measurement
 TINY = [
     "env.iterations=2", "env.real.batch_size=8", "algo.loop.model_steps=10", "algo.loop.barrier_steps=10",
     "algo.loop.barrier_batch_size=64", "algo.loop.policy_steps=2", "algo.loop.policy_batch_size=8",
     "algo.loop.imagined_episodes=4", "algo.networks.model_hidden=32", "algo.bound.steps=10", "algo.bound.episodes=10",
-    "algo.bound.batch_size=64", "evaluation.episodes=20", "final.episodes=20", "progress=false",
+    "algo.bound.batch_size=64", "algo.bound.model_steps=10", "algo.bound.heldout_episodes=20", "algo.bound.grid_per_side=21",
+    "evaluation.episodes=20", "final.episodes=20", "progress=false", "plots=false",
 ]
 
 
@@ -125,7 +126,7 @@ def test_a_killed_run_resumes_and_ends_with_the_uninterrupted_metrics(tmp_path):
     resumed = subprocess.run(_train_command(killed), env=env, capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "resuming from" in resumed.stdout
-    subprocess.run(_train_command(straight), env=env, capture_output=True, timeout=600, check=True)
+    run_training(train_config("env.iterations=4"), straight)  # the same run uninterrupted (in this process: same metrics)
     a = json.loads((killed / "metrics.json").read_text())
     b = json.loads((straight / "metrics.json").read_text())
     assert without_timing(a) == without_timing(b)
@@ -215,7 +216,8 @@ def test_cartpole_first_iteration_at_full_size_no_longer_diverges(tmp_path):
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("train", overrides=[
             "env=cartpole", "seed=1", "env.iterations=1", "evaluation.episodes=20", "final.episodes=20",
-            "algo.bound.model_steps=0", "algo.bound.steps=5", "algo.bound.episodes=5", "plots=false", "progress=false", "logger=none",
+            "algo.bound.model_steps=0", "algo.bound.steps=5", "algo.bound.episodes=5", "algo.bound.heldout_episodes=20", "plots=false",
+            "progress=false", "logger=none",
         ])
     metrics = run_training(cfg, tmp_path)
     assert metrics["real_env_steps_detail"]["training"] == 64 * 100 and math.isfinite(metrics["return_mean"])
