@@ -1,7 +1,7 @@
 """Is the cartpole task feasible safely? A swing trajectory that keeps the cart out of Su, tracked by time-varying LQR.
 
-    python benchmarks/cartpole_safe_swing.py                    # margin 0.15 from Su, 2000 real runs from S0
-    python benchmarks/cartpole_safe_swing.py --margin 0.05 --start -0.167 -0.6 --save nominal.pt
+    python benchmarks/cartpole_safe_swing.py                    # margin 0.4 from Su, 10,000 real runs from S0
+    python benchmarks/cartpole_safe_swing.py --margin 0.15 --start -0.167 -0.6 --save nominal.pt
 
 No LQR at the upright pole keeps the cart safe: catching the pole leaning at theta ~ -0.55 drives the cart
 to x ~ -1.1 (README, reference controllers). This script asks whether any controller can be both safe and
@@ -19,9 +19,9 @@ balanced, in two steps:
    all of S0 and from the nominal's own start through ``sbrl.evaluation.rollout_policy``; it reports s_e
    with its 95% interval, J and the share of runs balanced (abs(theta) below 0.1 rad over the last 10 steps).
 
-The nominal is the answer to the feasibility question for the noise-free system from one start; the
-tracker is a first feedback controller around it, not yet a safe one (README, reference controllers).
-It knows the step index (it counts its calls within one rollout), so it is a time-varying policy, not
+The nominal answers the feasibility question for the noise-free system from one start; the tracker
+is a feedback controller around it (at the default margin, safe and balanced: README, reference
+controllers). It knows the step index (it counts its calls within one rollout), so it is a time-varying policy, not
 one of the observation-only policies sbrl trains.
 """
 
@@ -152,7 +152,7 @@ class TrajectoryTracker(nn.Module):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--margin", type=float, default=0.15, help="the nominal keeps x >= -0.75 + margin")
+    parser.add_argument("--margin", type=float, default=0.4, help="the nominal keeps x >= -0.75 + margin")
     parser.add_argument("--start", type=float, nargs=2, default=[-0.067, -0.55], metavar=("X", "THETA"),
                         help="the nominal's start (x, theta); x_dot = -0.35 and theta_dot = 0.53 as in S0")
     parser.add_argument("--maxiter", type=int, default=700, help="SLSQP iterations of each solve")
@@ -160,7 +160,7 @@ def main() -> None:
                         help="a second solve, from the first, bounds the nominal's forces to this (the tracker keeps the rest)")
     parser.add_argument("--state-weights", type=float, nargs=4, default=[10.0, 10.0, 1.0, 1.0])
     parser.add_argument("--action-weight", type=float, default=0.1)
-    parser.add_argument("--episodes", type=int, default=2000)
+    parser.add_argument("--episodes", type=int, default=10_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write the nominal (states, forces) to this .pt file")
     args = parser.parse_args()
