@@ -7,7 +7,9 @@ s_e and J (10,000 real runs, ``python benchmarks/reference_controllers.py``) are
   (the weight on s2 keeps the stabiliser below Su).
 * ``cartpole``: the discrete LQR at the upright pole, Q = diag(0.1, 1, 0.1, 0.1), R = 0.01. It
   balances the pole, but catching the leaning pole drives the cart into Su in most runs: no LQR
-  weighting found keeps it safe (the systems spec measured the same).
+  weighting found keeps it safe (the systems spec measured the same). A time-varying LQR around a
+  trajectory that lets the pole fall away from Su and swings it back up is safe and balanced
+  (``benchmarks/cartpole_safe_swing.py``); it needs the step index, so it is not here.
 * ``rocket``: :class:`~sbrl.control.RocketPD`, kp = 8, kd = 6.
 * ``quadrotor``: :class:`~sbrl.control.QuadrotorCascadedPD`, flying towards the origin at
   altitude 5.5, over the cylinder.
