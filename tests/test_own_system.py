@@ -16,7 +16,8 @@ from sbrl.train import CONFIG_DIR, run_training
 HERE = Path(__file__).resolve().parent / "own_system"
 SMALL = ["algo.loop.model_steps=10", "algo.loop.barrier_steps=10", "algo.loop.barrier_batch_size=64", "algo.loop.policy_steps=2",
          "algo.loop.policy_batch_size=8", "algo.loop.imagined_episodes=4", "algo.bound.steps=10", "algo.bound.episodes=10",
-         "algo.bound.model_steps=10", "algo.bound.batch_size=64", "algo.bound.heldout_episodes=20", "algo.bound.grid_per_side=21", "evaluation.episodes=20", "final.episodes=20", "progress=false"]
+         "algo.bound.model_steps=10", "algo.bound.batch_size=64", "algo.bound.heldout_episodes=20", "algo.bound.grid_per_side=21",
+         "evaluation.episodes=20", "final.episodes=20", "progress=false"]
 
 
 @pytest.fixture
