@@ -44,7 +44,12 @@ SU_EDGE = -0.75  # the cartpole's Su is x <= -0.75 (sbrl.envs.Cartpole)
 
 
 def control_step(system, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """One noise-free control step of ``system`` without the action clip (the solver keeps actions in bounds)."""
+    """``system.step(state, action, noise=False)`` without its input checks and action clip.
+
+    The checks branch on the data, so ``ControlSystem.step`` cannot run under ``torch.func.vmap``; the
+    clip's gradient halves where a force sits exactly on its bound, as the solver's often do. The solver
+    keeps the forces within the bounds itself.
+    """
     h = system.dt / system.substeps
     for _ in range(system.substeps):
         state = state + h * system.dynamics(state, action)

@@ -3,6 +3,14 @@ import torch
 
 SYSTEM_NAMES = ("sde2d", "cartpole", "rocket", "quadrotor")
 
+# sbrl-train overrides of a run of a few seconds: a handful of steps per phase and in the final measurement
+SHORT_RUN = [
+    "algo.loop.model_steps=10", "algo.loop.barrier_steps=10", "algo.loop.barrier_batch_size=64", "algo.loop.policy_steps=2",
+    "algo.loop.policy_batch_size=8", "algo.loop.imagined_episodes=4", "algo.bound.steps=10", "algo.bound.episodes=10",
+    "algo.bound.batch_size=64", "algo.bound.model_steps=10", "algo.bound.heldout_episodes=20", "algo.bound.grid_per_side=21",
+    "evaluation.episodes=20", "final.episodes=20", "progress=false",
+]
+
 
 @pytest.fixture(autouse=True)
 def _seed_and_threads():

@@ -10,14 +10,11 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from conftest import SHORT_RUN
 from sbrl.configs import make_env, system_class
 from sbrl.train import CONFIG_DIR, run_training
 
 HERE = Path(__file__).resolve().parent / "own_system"
-SMALL = ["algo.loop.model_steps=10", "algo.loop.barrier_steps=10", "algo.loop.barrier_batch_size=64", "algo.loop.policy_steps=2",
-         "algo.loop.policy_batch_size=8", "algo.loop.imagined_episodes=4", "algo.bound.steps=10", "algo.bound.episodes=10",
-         "algo.bound.model_steps=10", "algo.bound.batch_size=64", "algo.bound.heldout_episodes=20", "algo.bound.grid_per_side=21",
-         "evaluation.episodes=20", "final.episodes=20", "progress=false"]
 
 
 @pytest.fixture
@@ -36,7 +33,7 @@ def test_a_system_of_your_own_trains_through_the_app_under_the_joblib_launcher(u
     code, conf = user_dirs
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(code), os.environ.get("PYTHONPATH")) if p))
     cmd = [sys.executable, "-m", "sbrl.train", "-m", f"hydra.searchpath=[file://{conf}]", "env=wall",
-           f"hydra.sweep.dir={tmp_path / 'sweep'}", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1", *SMALL]
+           f"hydra.sweep.dir={tmp_path / 'sweep'}", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1", *SHORT_RUN]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "sweep").rglob("metrics.json"))]
@@ -66,7 +63,7 @@ def test_a_wrong_own_system_is_rejected_before_training(user_dirs, monkeypatch, 
     code, conf = user_dirs
     monkeypatch.syspath_prepend(str(code))
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
-        cfg = compose("train", overrides=[f"hydra.searchpath=[file://{conf}]", "env=wall", *SMALL, *overrides])
+        cfg = compose("train", overrides=[f"hydra.searchpath=[file://{conf}]", "env=wall", *SHORT_RUN, *overrides])
     with pytest.raises(ValueError, match=message):
         run_training(cfg, tmp_path / "run")
     assert not (tmp_path / "run" / "checkpoint.pt").exists()

@@ -15,18 +15,13 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
+from conftest import SHORT_RUN
 from sbrl.trainers.checkpointing import load_checkpoint
 from sbrl.trainers import TrainingDivergedError
 from sbrl.train import CONFIG_DIR, run_training
 
-# a run of a few seconds: 2 iterations of 8 trajectories, a handful of steps per phase and in the final measurement
-TINY = [
-    "env.iterations=2", "env.real.batch_size=8", "algo.loop.model_steps=10", "algo.loop.barrier_steps=10",
-    "algo.loop.barrier_batch_size=64", "algo.loop.policy_steps=2", "algo.loop.policy_batch_size=8",
-    "algo.loop.imagined_episodes=4", "algo.networks.model_hidden=32", "algo.bound.steps=10", "algo.bound.episodes=10",
-    "algo.bound.batch_size=64", "algo.bound.model_steps=10", "algo.bound.heldout_episodes=20", "algo.bound.grid_per_side=21",
-    "evaluation.episodes=20", "final.episodes=20", "progress=false", "plots=false",
-]
+# a run of a few seconds: 2 iterations of 8 trajectories, a small model, the short phases of conftest.SHORT_RUN, no plots
+TINY = ["env.iterations=2", "env.real.batch_size=8", "algo.networks.model_hidden=32", *SHORT_RUN, "plots=false"]
 
 
 def train_config(*overrides):
