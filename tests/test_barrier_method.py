@@ -472,3 +472,22 @@ def test_fit_barrier_anneals_its_rate_and_gives_it_back():
     assert optimizer.param_groups[0]["initial_lr"] == 1e-2
     with pytest.raises(ValueError, match="lr_schedule='step' is unknown"):
         fit_barrier(loss, sample, steps=5, lr_schedule="step")
+
+
+def test_visited_term_pulls_a_saturated_barrier_down_where_the_lie_term_cannot():
+    """Along visited states where B has saturated at 1, the lie term has no gradient (1 -> 1 is no increase); -log(1 - B) has."""
+    real, sde, model, policy, barrier = _pieces()
+    with torch.no_grad():
+        barrier.module.mlp[-1].bias.fill_(12.0)   # sigmoid(12) = 0.999994
+    states = real.safety_spec.sample_state_space(64, torch.Generator().manual_seed(3))
+    visited = TensorDict({"observation": states[~real.safety_spec.is_unsafe(states)]}, [])
+    grads = {}
+    for term, weight in (("loss_lie", 0.0), ("loss_visited", 0.1)):
+        barrier.zero_grad()
+        out = BarrierLoss(barrier, model, policy, visited_weight=weight, seed=0)(visited)
+        out[term].backward()
+        grads[term] = float(barrier.module.mlp[-1].bias.grad)
+    assert abs(grads["loss_lie"]) < 1e-4 and grads["loss_visited"] == pytest.approx(0.1, rel=1e-3)
+    assert float(BarrierLoss(barrier, model, policy, seed=0)(visited)["loss_visited"]) == 0.0  # off by default
+    with pytest.raises(ValueError, match="visited_weight"):
+        BarrierLoss(barrier, model, policy, visited_weight=-1.0)

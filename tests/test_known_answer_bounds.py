@@ -66,13 +66,20 @@ def test_the_known_answers_are_what_the_module_says(truths):
     assert truths[UNSAFE] < 0.001
 
 
-@pytest.mark.parametrize("gain, seed", [(NEAR_CERTAIN, 0), (NEAR_CERTAIN, 1), (NEAR_095, 0), (UNSAFE, 0)])
-def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, seed):
+@pytest.mark.parametrize(
+    "gain, seed, visited_weight",
+    [(NEAR_CERTAIN, 0, 0.0), (NEAR_CERTAIN, 1, 0.0), (NEAR_095, 0, 0.0), (UNSAFE, 0, 0.0),
+     # the term that keeps B out of saturation along the runs (rocket's tuning) must not buy a false certificate
+     (NEAR_CERTAIN, 0, 0.1), (NEAR_095, 0, 0.1), (UNSAFE, 0, 0.1)],
+)
+def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, seed, visited_weight):
     torch.manual_seed(seed)
     barrier = SoftBarrier.from_spec(real.safety_spec, pin_unsafe=True)
+    loss_kwargs = {"lie_weight": 10.0, "adaptive_lie_weight": False, "expectation": GaussianExpectation(max_points=16),
+                   "visited_weight": visited_weight}
     bound = practical_lower_bound(
         real, KnownModelEnv.from_env(real, seed=seed), linear_policy(real.system, gain), barrier, steps=500, batch_size=512,
-        seed=seed, loss_kwargs={"lie_weight": 10.0, "adaptive_lie_weight": False, "expectation": GaussianExpectation(max_points=16)},
+        seed=seed, loss_kwargs=loss_kwargs,
     )
     truth = truths[gain]
     assert bound.delta == [0.0, 0.0]

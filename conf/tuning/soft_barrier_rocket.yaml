@@ -8,6 +8,9 @@ algo:
   policy:
     eta_penalty: square           # with log, the steep barrier's gradient at B ~ 0.01 swamped the return's (J -696 against -110 after 200 steps)
     state_space_weight: 10.0      # keep the runs inside S (|v| <= 10), where the barrier and its bounds are defined
+  bound:
+    loss:
+      visited_weight: 0.1         # -log(1 - B) on the visited states: the retrained barrier read 1 along every landing (bounds 0)
   loop:
     policy_steps: 100
     policy_lr: 3.0e-3

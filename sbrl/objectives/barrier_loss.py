@@ -23,7 +23,9 @@ INITIAL_LOSSES = ("linear", "log")
 class BarrierLoss(KeyedInputs, LossModule):
     """``w0 mean B(S0) + wu mean(-log B(Su)) + wl mean relu(E[B(s') | s] - B(s) + margin)``.
 
-    (``initial_loss="log"`` puts ``mean -log(1 - B(S0))`` in place of the first term.)
+    (``initial_loss="log"`` puts ``mean -log(1 - B(S0))`` in place of the first term; with
+    ``visited_weight`` > 0 a fourth term ``wv mean -log(1 - B)`` over the visited states outside Su
+    is added.)
 
     The conditional expectation is that of the model env's Gaussian step under the policy's action
     (:class:`~sbrl.modules.GaussianExpectation`, quadrature by default), over the visited states
@@ -35,7 +37,7 @@ class BarrierLoss(KeyedInputs, LossModule):
     absent from the input, ``num_initial`` and ``num_unsafe`` are drawn from the model env's safety
     spec with the loss's own generator).
 
-    Returns ``loss_initial``, ``loss_unsafe``, ``loss_lie`` (their sum is the objective) and the
+    Returns ``loss_initial``, ``loss_unsafe``, ``loss_lie``, ``loss_visited`` (their sum is the objective) and the
     detached diagnostics ``eta_hat`` (max B on the S0 samples), ``unsafe_min`` (min B on the Su
     samples: lam_u), ``lie_max`` (the largest increase), ``lie_violation_rate`` (share of visited
     states whose increase exceeds ``lie_tolerance``), ``lie_stderr`` (the expectation's mean
@@ -75,6 +77,17 @@ class BarrierLoss(KeyedInputs, LossModule):
             but keeps its gradient where the sigmoid saturates at 1: with the linear term a barrier
             pushed to B = 1 everywhere by a heavy lie weight (a trivial supermartingale) has no
             gradient back, which ended rocket runs with eta = 1 from their second iteration.
+        visited_weight (float >= 0): ``wv``, the weight of ``mean -log(1 - B)`` over the visited
+            states outside Su. Default 0 (off: the paper's three terms). Nothing else pulls B down
+            away from S0, and where B has saturated at 1 along a stretch of visited states the lie
+            term cannot either: its gradient there is ``B (1 - B)``, about 0, and ``1 -> 1`` is no
+            increase. On rocket with the exact model the retrained barrier read 1 at 90% of the
+            imagined states (steps 5 to 11 of every landing, which passes 2 to 3 m from Su), so
+            every bound was 0; with ``wv = 0.1`` (and the lie weight 10 of the bound) it read at
+            most 1e-4 there and c fell from 0.74 to 3e-6 per step. The term's gradient is B, so it
+            does not fade where B saturates; the lie term still holds B up where the next step
+            enters Su (its weight should stay well above ``wv``; ``tests/test_known_answer_bounds.py``
+            checks that no certificate then exceeds the true safe probability).
         expectation (GaussianExpectation, optional): the rule; default quadrature.
         seed (int, optional): seed of the S0 / Su sampler.
 
@@ -87,7 +100,7 @@ class BarrierLoss(KeyedInputs, LossModule):
         >>> loss = BarrierLoss(barrier, model, DeterministicPolicy.from_env(real, hidden=8), seed=0)
         >>> out = loss(TensorDict({"observation": real.safety_spec.sample_state_space(64)}, [64]))
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
-        ['loss_initial', 'loss_lie', 'loss_unsafe']
+        ['loss_initial', 'loss_lie', 'loss_unsafe', 'loss_visited']
         >>> loss.set_keys(observation="visited")
         >>> loss(TensorDict({}, []))
         Traceback (most recent call last):
@@ -111,7 +124,7 @@ class BarrierLoss(KeyedInputs, LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_initial", "loss_unsafe", "loss_lie", "eta_hat", "unsafe_min", "lie_max", "lie_violation_rate", "lie_stderr", "lie_weight"]
+    out_keys = ["loss_initial", "loss_unsafe", "loss_lie", "loss_visited", "eta_hat", "unsafe_min", "lie_max", "lie_violation_rate", "lie_stderr", "lie_weight"]
 
     def __init__(
         self,
@@ -132,6 +145,7 @@ class BarrierLoss(KeyedInputs, LossModule):
         unsafe_loss: str = "log",
         initial_loss: str = "linear",
         visited_unsafe: bool = False,
+        visited_weight: float = 0.0,
         expectation: GaussianExpectation | None = None,
         seed: int | None = None,
     ):
@@ -161,6 +175,7 @@ class BarrierLoss(KeyedInputs, LossModule):
             raise ValueError(f"initial_loss={initial_loss!r} is not supported; choose one of {INITIAL_LOSSES}.")
         self.initial_loss = initial_loss
         self.visited_unsafe = bool(visited_unsafe)
+        self.visited_weight = check_weight("visited_weight", visited_weight)
         self.expectation = expectation if expectation is not None else GaussianExpectation()
         self.generator = torch.Generator(device=model_env.device)
         seed_generator(self.generator, seed)
@@ -198,6 +213,7 @@ class BarrierLoss(KeyedInputs, LossModule):
                 "loss_initial": self.initial_weight * self._initial_term(b_initial, initial),
                 "loss_unsafe": self.unsafe_weight * self._unsafe_term(b_unsafe),
                 "loss_lie": weight * masked_mean(torch.relu(increase + self.lie_margin).squeeze(-1), outside),
+                "loss_visited": self._visited_term(visited, outside),
                 "eta_hat": b_initial.detach().max(),
                 "unsafe_min": b_unsafe.detach().min(),
                 "lie_max": lie_max,
@@ -207,6 +223,11 @@ class BarrierLoss(KeyedInputs, LossModule):
             },
             batch_size=[],
         )
+
+    def _visited_term(self, visited: torch.Tensor, outside: torch.Tensor) -> torch.Tensor:
+        if not self.visited_weight:
+            return visited.new_zeros(())
+        return self.visited_weight * masked_mean(self.barrier.neg_log_complement(visited).squeeze(-1), outside)
 
     def _initial_term(self, b_initial: torch.Tensor, initial: torch.Tensor) -> torch.Tensor:
         if self.initial_loss == "linear":
