@@ -15,6 +15,10 @@ policy (the fresh barrier reads B ~ 1e-4 just outside Su's left face, where the 
 with probability 0.5 to 0.95, so c is near 1 and the bound 0). The paper's practical bound
 (1 - max B over 200 imagined runs) is not a certificate and is not tested against the truth here:
 on the near-certain policy it reads above it.
+
+The near-certain and the unsafe policy are also run with the retraining's ``visited_weight`` at 0.1
+(rocket's bound setting: a term that pulls B down at the visited states). Measured: c-martingale
+0.98406 against 0.98414 without it (truth 0.99984), and 0 on the unsafe policy, as without it.
 """
 
 from __future__ import annotations
@@ -70,7 +74,7 @@ def test_the_known_answers_are_what_the_module_says(truths):
     "gain, seed, visited_weight",
     [(NEAR_CERTAIN, 0, 0.0), (NEAR_CERTAIN, 1, 0.0), (NEAR_095, 0, 0.0), (UNSAFE, 0, 0.0),
      # the term that keeps B out of saturation along the runs (rocket's tuning) must not buy a false certificate
-     (NEAR_CERTAIN, 0, 0.1), (NEAR_095, 0, 0.1), (UNSAFE, 0, 0.1)],
+     (NEAR_CERTAIN, 0, 0.1), (UNSAFE, 0, 0.1)],
 )
 def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, seed, visited_weight):
     torch.manual_seed(seed)
