@@ -81,8 +81,8 @@ class BarrierLoss(KeyedInputs, LossModule):
             states outside Su. Default 0 (off: the paper's three terms). Nothing else pulls B down
             away from S0, and where B has saturated at 1 along a stretch of visited states the lie
             term cannot either: its gradient there is ``B (1 - B)``, about 0, and ``1 -> 1`` is no
-            increase. On rocket with the exact model the retrained barrier read 1 at 90% of the
-            imagined states (steps 5 to 11 of every landing, which passes 2 to 3 m from Su), so
+            increase. On rocket with the exact model the retrained barrier read above 0.5 at 90% of the
+            imagined states (1 at steps 5 to 11 of every landing, which passes 1.7 to 2.8 m from Su), so
             every bound was 0; with ``wv = 0.1`` (and the lie weight 10 of the bound) it read at
             most 1e-4 there and c fell from 0.74 to 3e-6 per step. The term's gradient is B, so it
             does not fade where B saturates; the lie term still holds B up where the next step
