@@ -2,6 +2,7 @@
 
     python benchmarks/cartpole_safe_swing.py                    # margin 0.4 from Su, 10,000 real runs from S0
     python benchmarks/cartpole_safe_swing.py --margin 0.15 --start -0.167 -0.6 --save nominal.pt
+    python benchmarks/cartpole_safe_swing.py --episodes 2000 --distil 4    # and an observation-only MLP distilled from it
 
 No LQR at the upright pole keeps the cart safe: catching the pole leaning at theta ~ -0.55 drives the cart
 to x ~ -1.1 (README, reference controllers). This script asks whether any controller can be both safe and
@@ -23,6 +24,13 @@ The nominal answers the feasibility question for the noise-free system from one 
 is a feedback controller around it (at the default margin, safe and balanced: README, reference
 controllers). It knows the step index (it counts its calls within one rollout), so it is a time-varying policy, not
 one of the observation-only policies sbrl trains.
+
+3. **An observation-only policy** (``--distil ROUNDS``): sbrl's own ``DeterministicPolicy`` (the class and,
+   by default, the size that ``sbrl-train`` trains on cartpole) fitted to the tracker by behaviour cloning
+   and DAgger: each round fits it (mean squared error, Adam) to every state gathered so far labelled with
+   the tracker's force at that step, measures it alone on noisy real runs from S0, then adds the states of
+   runs where it acts (with the tracker acting in a share 0.5^round of the steps). It asks whether the
+   policy class, or the optimiser, keeps the soft barrier from this task.
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ from torch import nn
 
 from sbrl.envs import make
 from sbrl.evaluation import rollout_policy, summarize_rollout
+from sbrl.modules import DeterministicPolicy
 
 
 SU_EDGE = -0.75  # the cartpole's Su is x <= -0.75 (sbrl.envs.Cartpole)
@@ -155,6 +164,45 @@ class TrajectoryTracker(nn.Module):
         return (self.forces[k] - error @ self.gains[k].T).clamp(self.low, self.high)
 
 
+def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: int, seed: int) -> None:
+    """Behaviour cloning and DAgger of ``tracker`` into ``DeterministicPolicy.from_env(env, hidden=hidden)``; prints each round."""
+    system, spec = env.system, env.safety_spec
+    policy = DeterministicPolicy.from_env(env, hidden=hidden)
+    generator = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+
+    @torch.no_grad()
+    def labelled_run(share: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """States of ``episodes`` noisy runs from S0 (the tracker acts in ``share`` of the steps), with its forces."""
+        tracker.restart()
+        state, states, labels = spec.sample_initial(episodes, generator), [], []
+        for _ in range(system.horizon):
+            label = tracker(state)
+            states.append(state), labels.append(label)
+            own = policy.module(state)
+            state = system.step(state, torch.where(torch.rand(episodes, 1, generator=generator) < share, label, own), generator=generator)
+        return torch.cat(states), torch.cat(labels)
+
+    states, labels = labelled_run(1.0)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    clock = time.perf_counter()
+    for round_ in range(rounds):
+        for _ in range(3000):
+            batch = torch.randint(0, states.shape[0], (4096,), generator=generator)
+            loss = ((policy.module(states[batch]) - labels[batch]) ** 2).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        td = rollout_policy(env, policy, episodes, seed=seed + 100 + round_)
+        result = summarize_rollout(td)
+        balance = system.task_metrics(torch.cat([td["observation"][:, :1], td["next", "observation"]], dim=1))["cartpole_balance"]
+        print(f"distilled, round {round_} ({states.shape[0]:,} labelled states, fit MSE {float(loss.detach()):.2f}, {time.perf_counter() - clock:.0f} s): "
+              f"alone on {episodes} noisy real runs from S0: s_e {100 * result.safe_rate:.2f}% [{100 * result.ci_low:.2f}, "
+              f"{100 * result.ci_high:.2f}], J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%", flush=True)
+        more_states, more_labels = labelled_run(0.5 ** (round_ + 1))
+        states, labels = torch.cat([states, more_states]), torch.cat([labels, more_labels])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--margin", type=float, default=0.4, help="the nominal keeps x >= -0.75 + margin")
@@ -168,6 +216,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write the nominal (states, forces) to this .pt file")
+    parser.add_argument("--distil", type=int, default=0, metavar="ROUNDS", help="DAgger rounds into sbrl's DeterministicPolicy (0: none)")
+    parser.add_argument("--distil-episodes", type=int, default=2000, help="real runs per DAgger round and per measurement")
+    parser.add_argument("--distil-hidden", type=int, default=64, help="the policy's width (sbrl-train's default: 64)")
     args = parser.parse_args()
 
     env = make("cartpole", seed=args.seed)
@@ -202,6 +253,8 @@ def main() -> None:
               f"s_e {100 * result.safe_rate:.2f}% [{100 * result.ci_low:.2f}, {100 * result.ci_high:.2f}], "
               f"J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%, "
               f"min x {float(visited[..., 0].min()):.3f}")
+    if args.distil:
+        distil(env, tracker, args.distil, args.distil_episodes, args.distil_hidden, args.seed + 2)
 
 
 if __name__ == "__main__":
