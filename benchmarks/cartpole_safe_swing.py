@@ -29,7 +29,7 @@ one of the observation-only policies sbrl trains.
    by default, the size that ``sbrl-train`` trains on cartpole) fitted to the tracker by behaviour cloning
    and DAgger: each round fits it (mean squared error, Adam) to every state gathered so far labelled with
    the tracker's force at that step, measures it alone on noisy real runs from S0, then adds the states of
-   runs where it acts (with the tracker acting in a share 0.5^round of the steps). It asks whether the
+   runs where it acts (after round k the tracker acts in a share 0.5^(k + 1) of their steps). It asks whether the
    policy class, or the optimiser, keeps the soft barrier from this task.
 """
 
