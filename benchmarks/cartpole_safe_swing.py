@@ -36,6 +36,7 @@ one of the observation-only policies sbrl trains.
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 
 import numpy as np
@@ -164,12 +165,16 @@ class TrajectoryTracker(nn.Module):
         return (self.forces[k] - error @ self.gains[k].T).clamp(self.low, self.high)
 
 
-def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: int, seed: int) -> None:
-    """Behaviour cloning and DAgger of ``tracker`` into ``DeterministicPolicy.from_env(env, hidden=hidden)``; prints each round."""
+def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: int, seed: int) -> DeterministicPolicy:
+    """Behaviour cloning and DAgger of ``tracker`` into ``DeterministicPolicy.from_env(env, hidden=hidden)``.
+
+    Prints each round; returns the round's policy with the best min(s_e, balanced share) on its measurement.
+    """
     system, spec = env.system, env.safety_spec
+    torch.manual_seed(seed)  # the policy's initial weights
     policy = DeterministicPolicy.from_env(env, hidden=hidden)
     generator = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
+    best, best_score = copy.deepcopy(policy), -1.0
 
     @torch.no_grad()
     def labelled_run(share: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -199,8 +204,12 @@ def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: 
         print(f"distilled, round {round_} ({states.shape[0]:,} labelled states, fit MSE {float(loss.detach()):.2f}, {time.perf_counter() - clock:.0f} s): "
               f"alone on {episodes} noisy real runs from S0: s_e {100 * result.safe_rate:.2f}% [{100 * result.ci_low:.2f}, "
               f"{100 * result.ci_high:.2f}], J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%", flush=True)
+        score = min(result.safe_rate, float(balance["balanced_share"]))
+        if score > best_score:
+            best, best_score = copy.deepcopy(policy), score
         more_states, more_labels = labelled_run(0.5 ** (round_ + 1))
         states, labels = torch.cat([states, more_states]), torch.cat([labels, more_labels])
+    return best
 
 
 def main() -> None:
@@ -219,6 +228,8 @@ def main() -> None:
     parser.add_argument("--distil", type=int, default=0, metavar="ROUNDS", help="DAgger rounds into sbrl's DeterministicPolicy (0: none)")
     parser.add_argument("--distil-episodes", type=int, default=2000, help="real runs per DAgger round and per measurement")
     parser.add_argument("--distil-hidden", type=int, default=64, help="the policy's width (sbrl-train's default: 64)")
+    parser.add_argument("--save-policy", default=None, help="write the best round's policy state_dict here "
+                        "(a start for sbrl-train algo.networks.policy_init=...)")
     args = parser.parse_args()
 
     env = make("cartpole", seed=args.seed)
@@ -254,7 +265,9 @@ def main() -> None:
               f"J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%, "
               f"min x {float(visited[..., 0].min()):.3f}")
     if args.distil:
-        distil(env, tracker, args.distil, args.distil_episodes, args.distil_hidden, args.seed + 2)
+        policy = distil(env, tracker, args.distil, args.distil_episodes, args.distil_hidden, args.seed + 2)
+        if args.save_policy:
+            torch.save(policy.state_dict(), args.save_policy)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 from hydra.utils import get_class
 from torchrl.trainers.algorithms.configs.envs import EnvConfig
@@ -169,6 +169,9 @@ class SoftBarrierNetworks:
     policy_hidden: int = 64
     policy_depth: int = 2
     policy_features: str = "state"  # state | body_frame (rigid bodies: sbrl.control.BodyFrameFeatures)
+    # a DeterministicPolicy state_dict (.pt) to start from instead of random weights: a pretrained or
+    # distilled policy (benchmarks/cartpole_safe_swing.py --save-policy); null: random (the method)
+    policy_init: Optional[str] = None
     value_hidden: int = 64          # the value of the bootstrapped policy phase (algo.loop.policy_bootstrap)
     value_depth: int = 2
 

@@ -188,6 +188,24 @@ def test_impossible_config_is_rejected_before_training(tmp_path, override, messa
     assert not (tmp_path / "checkpoint.pt").exists()
 
 
+def test_policy_init_starts_from_saved_weights_and_rejects_what_does_not_fit(tmp_path):
+    from sbrl.envs import make
+    from sbrl.modules import DeterministicPolicy
+    from sbrl.trainers.algorithms.soft_barrier import load_policy_init
+
+    real = make("sde2d")
+    saved, fresh = DeterministicPolicy.from_env(real), DeterministicPolicy.from_env(real)
+    torch.save(saved.state_dict(), tmp_path / "policy.pt")
+    load_policy_init(fresh, str(tmp_path / "policy.pt"))
+    assert all(torch.equal(a, b) for a, b in zip(saved.state_dict().values(), fresh.state_dict().values()))
+    torch.save(DeterministicPolicy.from_env(real, hidden=8).state_dict(), tmp_path / "small.pt")
+    with pytest.raises(ValueError, match=r"does not fit the policy: expected .*'module.mlp.0.weight': \(64, 2\)"):
+        run_training(train_config(f"algo.networks.policy_init={tmp_path / 'small.pt'}"), tmp_path / "run")
+    with pytest.raises(FileNotFoundError, match="algo.networks.policy_init=.*no such file"):
+        run_training(train_config(f"algo.networks.policy_init={tmp_path / 'none.pt'}"), tmp_path / "run")
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
 def test_a_diverging_run_stops_clearly_and_keeps_its_last_good_checkpoint(tmp_path, monkeypatch):
     import sbrl.trainers.soft_barrier_stepper as stepper_module
 

@@ -34,6 +34,20 @@ def loss_kwargs(node: DictConfig) -> dict:
     return {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if not k.startswith("_")}
 
 
+def load_policy_init(policy: DeterministicPolicy, path: str) -> None:
+    """Load the state_dict at ``path`` (``weights_only=True``) into ``policy``, or say which keys or shapes do not fit."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    own = policy.state_dict()
+    if not isinstance(state, dict) or set(state) != set(own) or any(tuple(state[k].shape) != tuple(own[k].shape) for k in own):
+        got = {k: tuple(v.shape) for k, v in state.items()} if isinstance(state, dict) else type(state).__name__
+        raise ValueError(
+            f"algo.networks.policy_init={path!r} does not fit the policy: expected {{key: shape}} "
+            f"{ {k: tuple(v.shape) for k, v in own.items()} }, got {got}; save a DeterministicPolicy of the same "
+            "algo.networks.policy_hidden, policy_depth and policy_features."
+        )
+    policy.load_state_dict(state)
+
+
 @dataclass
 class SoftBarrierRun(TrainingRun):
     """The soft barrier's run: its networks and model for the final bound and the pictures."""
@@ -125,11 +139,17 @@ class SoftBarrierAlgorithm:
                 "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
             )
         for key, value in algo.networks.items():
-            if key not in ("barrier_pin_unsafe", "model_input_clip", "policy_features"):
+            if key not in ("barrier_pin_unsafe", "model_input_clip", "policy_features", "policy_init"):
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
         check_input_features("algo.networks.policy_features", algo.networks.policy_features)
+        init = algo.networks.policy_init
+        if init is not None and not Path(init).is_file():
+            raise FileNotFoundError(
+                f"algo.networks.policy_init={init!r}: no such file; give the path of a saved DeterministicPolicy "
+                "state_dict (torch.save(policy.state_dict(), path)), or null to start from random weights."
+            )
         if algo.model not in ("learned", "known"):
             raise ValueError(f"algo.model={algo.model!r} is unknown; choose learned (the neural SDE) or known (the system's own step).")
         if algo.expectation.rule not in ("quadrature", "monte_carlo"):
@@ -174,6 +194,8 @@ class SoftBarrierAlgorithm:
             model_loss = SDEModelLoss(sde, dt=model_env.dt)
         features = make_input_features(net.policy_features, system)
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth, features=features).to(device)
+        if net.policy_init is not None:
+            load_policy_init(policy, net.policy_init)
         barrier = SoftBarrier.from_spec(
             real.safety_spec, pin_unsafe=net.barrier_pin_unsafe, hidden=net.barrier_hidden, depth=net.barrier_depth
         ).to(device)
