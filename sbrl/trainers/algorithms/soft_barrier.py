@@ -23,6 +23,7 @@ from sbrl.trainers.algorithms.common import (
 )
 from sbrl.trainers.barrier_phase import LR_SCHEDULES, imagined_states
 from sbrl.trainers.accounting import PhaseClock
+from sbrl.trainers.checkpointing import load_checkpoint
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.replay import AccumulatingReplay
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
@@ -36,7 +37,7 @@ def loss_kwargs(node: DictConfig) -> dict:
 
 def load_policy_init(policy: DeterministicPolicy, path: str) -> None:
     """Load the state_dict at ``path`` (``weights_only=True``) into ``policy``, or say which keys or shapes do not fit."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = load_checkpoint(path)
     own = policy.state_dict()
     if not isinstance(state, dict) or set(state) != set(own) or any(tuple(state[k].shape) != tuple(own[k].shape) for k in own):
         got = {k: tuple(v.shape) for k, v in state.items()} if isinstance(state, dict) else type(state).__name__
