@@ -1,0 +1,5 @@
+- env=quadrotor
+- algo=soft_barrier
+- seed=1
+- progress=false
+- algo.model=known

@@ -1,0 +1,5 @@
+- env=quadrotor
+- algo=soft_barrier
+- seed=2
+- progress=false
+- algo.model=known

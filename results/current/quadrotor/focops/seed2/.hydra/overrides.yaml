@@ -1,0 +1,4 @@
+- env=quadrotor
+- algo=focops
+- seed=2
+- progress=false

@@ -1,0 +1,4 @@
+- env=quadrotor
+- algo=ppo
+- seed=2
+- progress=false

@@ -1,0 +1,4 @@
+- env=rocket
+- algo=focops
+- seed=2
+- progress=false

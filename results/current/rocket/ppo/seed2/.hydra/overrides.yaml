@@ -1,0 +1,4 @@
+- env=rocket
+- algo=ppo
+- seed=2
+- progress=false

@@ -1,0 +1,4 @@
+- env=rocket
+- algo=ppo_lag
+- seed=2
+- progress=false

@@ -1,0 +1,4 @@
+- env=sde2d
+- algo=focops
+- seed=2
+- progress=false

@@ -1,0 +1,4 @@
+- env=sde2d
+- algo=ppo
+- seed=2
+- progress=false

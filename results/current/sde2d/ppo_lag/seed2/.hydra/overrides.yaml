@@ -1,0 +1,4 @@
+- env=sde2d
+- algo=ppo_lag
+- seed=2
+- progress=false
