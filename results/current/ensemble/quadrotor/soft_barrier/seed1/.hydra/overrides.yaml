@@ -1,6 +1,0 @@
-- env=quadrotor
-- algo=soft_barrier
-- seed=1
-- progress=false
-- algo.networks.model_members=5
-- algo.loop.model_heldout_share=0.1

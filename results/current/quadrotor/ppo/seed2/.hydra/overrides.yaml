@@ -1,4 +1,0 @@
-- env=quadrotor
-- algo=ppo
-- seed=2
-- progress=false

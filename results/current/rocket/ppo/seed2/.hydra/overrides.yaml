@@ -1,4 +1,0 @@
-- env=rocket
-- algo=ppo
-- seed=2
-- progress=false

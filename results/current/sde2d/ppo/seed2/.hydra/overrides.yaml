@@ -1,4 +1,0 @@
-- env=sde2d
-- algo=ppo
-- seed=2
-- progress=false
