@@ -72,6 +72,9 @@ def check_train_config(cfg: DictConfig) -> None:
             )
     if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool) or cfg.seed < 0:
         raise ValueError(f"seed={cfg.seed!r} is invalid: expected an integer >= 0.")
+    threads = cfg.get("threads")
+    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+        raise ValueError(f"threads={threads!r} is invalid: expected an integer >= 1, or null for torch's default.")
     try:
         torch.device(cfg.device)
     except (RuntimeError, TypeError) as err:
@@ -235,7 +238,16 @@ def format_summary(metrics: dict) -> str:
 def run_training(cfg: DictConfig, run_dir: Path) -> dict:
     """Check ``cfg``, train (resuming from ``run_dir``'s checkpoint if there is one) and report."""
     check_train_config(cfg)
-    run_dir = Path(run_dir)
+    previous_threads = torch.get_num_threads()
+    if cfg.get("threads") is not None:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _train_and_report(cfg, Path(run_dir))
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _train_and_report(cfg: DictConfig, run_dir: Path) -> dict:
     run, state = build_run(cfg, run_dir)
     if state is not None:
         print(f"resuming from {run_dir / cfg.checkpoint.file} at {run.trainer.collected_frames} of {run.total_frames} real steps")

@@ -176,6 +176,65 @@ def test_state_space_term_is_zero_inside_s_and_pulls_runs_back_into_it():
         SoftBarrierPolicyLoss(policy, barrier, model, state_space_margin=1.0)
 
 
+def test_subsampled_lie_term_estimates_the_full_one_without_bias():
+    """``lie_states=k``: a fresh uniform draw of k states per call, whose mean over calls is the all-states term."""
+    real, sde, model, policy, barrier = _pieces()
+    torch.manual_seed(3)
+    start = TensorDict({"observation": (torch.rand(400, 2) * 2 - 1) * 3}, [400])   # spread over S = [-3, 3]^2
+    full = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1)   # horizon 1: the lie term's states are the start states
+    reference = full(start)
+    assert float(reference["loss_lie"].detach()) > 0
+    all_of_them = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1, lie_states=400)
+    assert torch.equal(all_of_them(start)["loss_lie"], reference["loss_lie"])
+    sub = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1, lie_states=40)
+    draws = torch.stack([sub(start)["loss_lie"].detach() for _ in range(300)])
+    assert draws.std() > 0                                              # each call draws other states
+    stderr = draws.std() / 300**0.5
+    assert abs(float(draws.mean() - reference["loss_lie"].detach())) < 4 * float(stderr)
+    out = sub(start)
+    out["loss_lie"].backward()
+    assert _grads(policy)                                               # the gradient still reaches the policy
+    assert float(out["lie_max"].detach()) <= float(reference["lie_max"].detach())
+    with pytest.raises(ValueError, match="lie_states"):
+        SoftBarrierPolicyLoss(policy, barrier, model, lie_states=0)
+
+
+@pytest.mark.parametrize("penalty", ["square", "log"])
+def test_unsafe_edge_holds_the_policy_to_b_equal_one_on_su_where_the_barrier_reads_zero(penalty):
+    """A barrier near 0 everywhere: without the edge, runs inside Su cost nothing; with it they cost >= the floor and are pushed out."""
+    real, _, _, policy, barrier = _pieces()
+    # the model stands still (mu = sigma = 0): the imagined states are the start states
+    model = SDEModelEnv(BrownianMotionWithDrift(0.0, 0.0, state_dim=2), real.safety_spec, [-1.0], [1.0], dt=0.1, horizon=5, batch_size=None, seed=0)
+    with torch.no_grad():
+        barrier.module.mlp[-1].bias.fill_(-20.0)    # B ~ 2e-9 on all of S, Su included
+    inside = torch.tensor([[-0.5, 1.3]]).expand(8, 2).clone().requires_grad_(True)   # Su: [-1, 0] x [1.2, 1.7]; 0.1 deep
+    far = torch.tensor([[2.5, -2.5]]).expand(8, 2)
+    plain = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1, eta_penalty=penalty, eta_weight=1.0)
+    edged = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1, eta_penalty=penalty, eta_weight=1.0, unsafe_edge=0.05)
+    assert float(plain(TensorDict({"observation": inside.detach()}, [8]))["loss_eta"]) < 1e-6
+    out = edged(TensorDict({"observation": inside}, [8]))
+    floor = torch.sigmoid(torch.tensor(0.1 / 0.05)) ** 2 if penalty == "square" else torch.nn.functional.softplus(torch.tensor(0.1 / 0.05))
+    assert float(out["loss_eta"]) >= 0.9 * float(floor)
+    (grad,) = torch.autograd.grad(out["loss_eta"], inside)
+    assert bool((grad[:, 1] > 0).all())           # descending the term moves s2 down, out of Su through its nearest face
+    assert float(edged(TensorDict({"observation": far}, [8]))["loss_eta"]) < 1e-6   # far from Su the floor is ~0
+    with pytest.raises(ValueError, match="unsafe_edge"):
+        SoftBarrierPolicyLoss(policy, barrier, model, unsafe_edge=0.0)
+
+
+def test_unsafe_edge_counts_a_run_up_to_its_first_state_in_su():
+    """ds = dt from -0.25 into Su = [0, inf): the floor reads the entry at 0.05, not the run's later, deeper states."""
+    spec = SafetySpec(1, Point([-0.25]), Box([0.0], [math.inf], sample_high=[1.0]), Box([-4.0], [1.0]), NormReward((0,)))
+    model = SDEModelEnv(BrownianMotionWithDrift(1.0, 0.0), spec, [-1.0], [1.0], dt=0.1, horizon=10, batch_size=None, seed=0)
+    barrier = SoftBarrier.from_spec(spec, hidden=8)
+    with torch.no_grad():
+        barrier.module.mlp[-1].bias.fill_(-20.0)
+    loss = SoftBarrierPolicyLoss(zero_policy(), barrier, model, eta_penalty="log", eta_weight=1.0, unsafe_edge=0.05)
+    out = loss(TensorDict({"observation": torch.tensor([[-0.25]])}, [1]))
+    entry = float(torch.nn.functional.softplus(torch.tensor(0.05 / 0.05)))   # the run ends 0.75 deep: softplus(15) = 15
+    assert abs(float(out["loss_eta"]) - entry) < 1e-3
+
+
 def test_policy_loss_moves_only_the_policy_and_restores_flags():
     real, sde, model, policy, barrier = _pieces()
     sde.drift_skip.weight.requires_grad_(False)   # a user's own freeze must survive the loss

@@ -171,6 +171,7 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("algo.loop.model_lr=-1", "model_lr"),
         ("device=gpu7", "device='gpu7' is invalid"),
         ("seed=-1", "seed=-1 is invalid"),
+        ("threads=0", "threads=0 is invalid"),
         ("+algo.bound.loss.lie_wieght=3", r"algo.bound.loss has unknown key\(s\) \['lie_wieght'\]"),
         ("algo.barrier.lie_wieght=3", "lie_wieght"),
         ("algo.loop.model_lr_decay=2", "model_lr_decay"),
@@ -186,6 +187,21 @@ def test_impossible_config_is_rejected_before_training(tmp_path, override, messa
     with pytest.raises((ValueError, HydraException), match=message):
         run_training(train_config(override), tmp_path)
     assert not (tmp_path / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_threads_hold_while_the_run_trains_and_are_given_back_after(tmp_path, monkeypatch, threads):
+    import sbrl.train
+
+    seen = []
+    monkeypatch.setattr(sbrl.train, "_train_and_report", lambda cfg, run_dir: seen.append(torch.get_num_threads()) or {})
+    before = torch.get_num_threads()
+    torch.set_num_threads(3 - threads)       # the other count, so that the run's own setting shows
+    try:
+        run_training(train_config(f"threads={threads}"), tmp_path)
+        assert seen == [threads] and torch.get_num_threads() == 3 - threads
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_policy_init_starts_from_saved_weights_and_rejects_what_does_not_fit(tmp_path):

@@ -13,6 +13,7 @@ barrier:                    # sbrl.objectives.BarrierLoss
 policy:                     # sbrl.objectives.SoftBarrierPolicyLoss
   eta_weight: 0.3           # a larger weight left J lower on sde2d at the same bound
   eta_penalty: log          # -log(1 - B) keeps a gradient where B saturates (square: eta_traj^2)
+  lie_states: 1024          # the supermartingale term at 1024 of the 6400 imagined states: a policy step 0.50 -> 0.24 s on sde2d (1 thread)
 
 expectation:                # sbrl.modules.GaussianExpectation: E[B(s') | s] of the model's step
   max_points: 16            # 16 nodes in 1-D, 4 x 4 in 2-D: bounds the cost when the model's diffusion turns 2-D

@@ -70,8 +70,23 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
       which equals B where B is small but keeps its gradient where B saturates near 1, so a policy
       whose imagined runs all enter Su is still pushed out (with the square, B = 1 everywhere
       gives no gradient).
+      With ``unsafe_edge=w`` the term reads ``max(B(s), sigmoid(m(s) / w))`` in place of B, where
+      ``m`` is the spec's signed distance into Su (:meth:`~sbrl.envs.SafetySpec.unsafe_margin`,
+      ``>= 0`` exactly on Su): B is 1 on Su by definition, and this holds the policy to it where
+      the learned barrier does not (on cartpole B read near 0 where the runs crossed into Su, so
+      crossing cost the policy nothing). With the log penalty the floor is ``softplus(m / w)``:
+      about ``exp(m / w)`` outside Su, linear in the depth inside it. The floor counts each run
+      up to its first state in Su (the process stopped on entering Su, as in the bound): a run
+      that went on far into Su would otherwise put the maximum at its last, deepest state, whose
+      gradient runs back through the whole unstable rollout (on cartpole the policy's first 40
+      steps then took the cart 178 m into Su).
     * ``L_lie``: the barrier loss's supermartingale term at the imagined states (detached), whose
       gradient reaches the policy only through its action, i.e. through the model's next states.
+      With ``lie_states=k`` it is the mean over ``k`` of them drawn uniformly without replacement
+      (with the model env's generator, ``model_env.rng``) at every call: an unbiased estimate of
+      the same mean at a fraction of the cost (E[B(s') | s] evaluates the barrier at every
+      quadrature node of every state: on sde2d, 16 nodes at 6,400 states, the largest share of a
+      policy step).
     * ``L_S`` (``state_space_weight``): the mean over the imagined states of the excess beyond the
       box of S, in half-widths, summed over coordinates (0 inside S; linear, so that its pull does
       not fade at S's face). The barrier, and so every bound, is only defined on S (its input is
@@ -110,6 +125,11 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         state_space_margin (float in [0, 1)): ``L_S`` starts this share of each half-width inside
             S's face, so that the runs keep off the face, where the barrier is trained least.
             Default 0.
+        unsafe_edge (float > 0, optional): the width ``w`` (in the units of Su's coordinates) of
+            the floor on Su (see above); ``None`` (default): B alone.
+        lie_states (int, optional): imagined states drawn for ``L_lie`` at each call (see above);
+            ``None`` (default): all of them. ``lie_max`` is then the largest increase over the
+            drawn states.
 
     Example:
         >>> from sbrl.envs import SDEModelEnv, make
@@ -158,6 +178,8 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         eta_reduction: str = "all",
         state_space_weight: float = 0.0,
         state_space_margin: float = 0.0,
+        lie_states: int | None = None,
+        unsafe_edge: float | None = None,
     ):
         super().__init__()
         self._set_in_keys()
@@ -193,6 +215,8 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         if not 0 <= state_space_margin < 1:
             raise ValueError(f"state_space_margin={state_space_margin!r} is invalid: expected a share of S's half-widths in [0, 1), e.g. 0.2.")
         self.state_space_margin = float(state_space_margin)
+        self.lie_states = None if lie_states is None else check_positive_int("lie_states", lie_states)
+        self.unsafe_edge = None if unsafe_edge is None else check_positive_float("unsafe_edge", unsafe_edge)
 
     def effective_horizon(self) -> float:
         """The steps the return sums over: ``horizon``, or with a value network ``min(model horizon, 1 / (1 - gamma))``."""
@@ -217,6 +241,13 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
 
     def _eta_term(self, b: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         values = b if self.eta_penalty == "square" else self.barrier.neg_log_complement(states)
+        if self.unsafe_edge is not None:
+            margin = self.model_env.safety_spec.unsafe_margin(states)              # (*batch, T+1)
+            entered = margin >= 0
+            stopped = (torch.cumsum(entered.to(torch.int32), -1) - entered.to(torch.int32)) > 0   # after the first entry
+            depth = (margin / self.unsafe_edge).unsqueeze(-1)
+            floor = torch.sigmoid(depth) if self.eta_penalty == "square" else torch.nn.functional.softplus(depth)
+            values = torch.maximum(values, floor * (~stopped).unsqueeze(-1))
         if self.eta_reduction == "all":
             top = smooth_max(values, self.temperature)
         else:
@@ -231,6 +262,14 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         excess = torch.relu((states - (low + high) / 2).abs() - (1 - self.state_space_margin) * half) / half
         return self.state_space_weight * excess.sum(-1).mean()
 
+    def _lie_inputs(self, visited: torch.Tensor) -> torch.Tensor:
+        """The states of ``L_lie``: all of ``visited`` ``(n, d)``, or ``lie_states`` of them drawn without replacement."""
+        if self.lie_states is None or self.lie_states >= visited.shape[0]:
+            return visited
+        rng = self.model_env.rng
+        chosen = torch.randperm(visited.shape[0], generator=rng, device=rng.device)[: self.lie_states]
+        return visited[chosen.to(visited.device)]
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         start = self.get_states(tensordict, "observation", self.barrier.state_dim)
         if not bool(torch.isfinite(self.return_scale)):
@@ -244,7 +283,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
             b = self.barrier.value(states)
             increase, _, outside = supermartingale_increase(
                 self.barrier.value, self.model_env, self.policy,
-                traj.get("observation").detach().reshape(-1, start.shape[-1]), self.expectation,
+                self._lie_inputs(traj.get("observation").detach().reshape(-1, start.shape[-1])), self.expectation,
             )
         lie = masked_mean(torch.relu(increase + self.lie_margin).squeeze(-1), outside)
         return TensorDict(
