@@ -29,7 +29,8 @@ evaluation:
 selection:
   rule: imagined            # imagined (highest imagined J among iterations whose imagined s_e >= min_safe_rate: no real
                             # episode; methods without a model fall back to last) | best (the same over the real
-                            # evaluations above, whose episodes then count as real steps) | last
+                            # evaluations above, whose episodes then count as real steps) | last | imagined_last_model
+                            # (every evaluated iteration scored again, at the end, under the last model)
   min_safe_rate: 0.999
 
 # ---- final measurement, on fresh evaluation seeds after the selection ----

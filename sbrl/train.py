@@ -154,13 +154,15 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     draws its pictures.
     """
     started = time.perf_counter()
+    if run.selection.rule == "imagined_last_model":  # the imagined evaluations' next seed: states and noise none of them drew
+        run.selection.rescore(run.selection.evaluation.seed + run.selection.evaluation.count)
     selected = run.selection.restore()
     real = rollout_policy(run.real_env, run.policy, cfg.final.episodes, seed=derived_seed(cfg.seed, SeedStream.FINAL_EVALUATION))
     evaluation = summarize_rollout(real)
     metrics = {
         "system": cfg.env.real.name, "algo": cfg.algo.name, "seed": cfg.seed,
         "selection": {"rule": run.selection.rule, "min_safe_rate": cfg.selection.min_safe_rate, "iteration": selected,
-                      "compared": run.selection.history},
+                      "compared": run.selection.history, **({"rescored": run.selection.rescored} if run.selection.rescored else {})},
         "safe_rate": evaluation.safe_rate, "safe_rate_ci": [evaluation.ci_low, evaluation.ci_high],
         "return_mean": evaluation.return_mean, "return_std": evaluation.return_std,
         "evaluation_episodes": evaluation.episodes, "first_unsafe_steps": evaluation.first_unsafe_steps,

@@ -58,3 +58,39 @@ def test_imagined_rule_compares_evaluations_in_the_model_and_spends_no_real_epis
     assert selection.history == [{"iteration": 0, "safe_rate": out["imagined/safe_rate"], "return_mean": out["imagined/return_mean"]}]
     again = ImaginedEvaluationHook(KnownModelEnv.from_env(real, seed=0), reference_controller(real), episodes=100, seed=3)()
     assert again == out, "an imagined evaluation is reproducible from its seed"
+
+
+class LastModelVerdict:
+    """An imagined evaluation whose ``measure`` reads the policy's weight (its iteration) and looks up the last model's verdict."""
+
+    def __init__(self, verdicts):
+        self.verdicts, self.seeds, self.last = verdicts, [], None
+
+    def measure(self, seed):
+        self.seeds.append(seed)
+        safe_rate, ret = self.verdicts[int(self.policy.weight)]
+        self.last = SimpleNamespace(safe_rate=safe_rate, return_mean=ret)
+
+
+def test_imagined_last_model_scores_every_iteration_again_under_the_last_model():
+    """Each iteration's own model liked iteration 0; the last model sees it unsafe and prefers iteration 2."""
+    evaluation = LastModelVerdict({0: (0.5, -60.0), 1: (1.0, -80.0), 2: (1.0, -75.0)})
+    policy = nn.Linear(1, 1)
+    evaluation.policy = policy
+    selection = PolicySelection(evaluation, policy, nn.Linear(1, 1), rule="imagined_last_model")
+    for iteration, (safe_rate, ret) in enumerate([(1.0, -60.0), (1.0, -90.0), (0.9, -70.0)]):
+        with torch.no_grad():
+            policy.weight.fill_(iteration)
+        evaluation.last = SimpleNamespace(safe_rate=safe_rate, return_mean=ret)
+        selection()
+    assert selection.iteration == 0, "while training it compares as the imagined rule"
+    resumed = PolicySelection(evaluation, policy, nn.Linear(1, 1), rule="imagined_last_model")
+    resumed.load_state_dict(selection.state_dict())          # a resumed run keeps the candidates
+    resumed.rescore(seed=7)
+    assert evaluation.seeds == [7, 7, 7], "one seed for every candidate"
+    assert [r["safe_rate"] for r in resumed.rescored] == [0.5, 1.0, 1.0]
+    with torch.no_grad():
+        policy.weight.fill_(-1.0)
+    assert resumed.restore() == 2 and float(policy.weight) == 2.0
+    with pytest.raises(RuntimeError, match="imagined_last_model"):
+        PolicySelection(evaluation, policy, nn.Linear(1, 1), rule="imagined").rescore(seed=0)

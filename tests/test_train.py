@@ -204,6 +204,14 @@ def test_threads_hold_while_the_run_trains_and_are_given_back_after(tmp_path, mo
         torch.set_num_threads(before)
 
 
+def test_imagined_last_model_rule_rescores_every_iteration_and_reports_the_best(tmp_path):
+    metrics = run_training(train_config("selection.rule=imagined_last_model"), tmp_path)
+    selection = metrics["selection"]
+    assert [r["iteration"] for r in selection["rescored"]] == [0, 1] and metrics["real_env_steps"] == 1600
+    best = max(selection["rescored"], key=lambda r: (r["safe_rate"] >= 0.999, r["safe_rate"] if r["safe_rate"] < 0.999 else 0, r["return_mean"]))
+    assert selection["iteration"] == best["iteration"]
+
+
 def test_policy_init_starts_from_saved_weights_and_rejects_what_does_not_fit(tmp_path):
     from sbrl.envs import make
     from sbrl.modules import DeterministicPolicy

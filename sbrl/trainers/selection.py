@@ -8,7 +8,7 @@ from torchrl.trainers import TrainerHookBase
 
 from sbrl._validation import check_fraction
 
-SELECTION_RULES = ("last", "best", "imagined")
+SELECTION_RULES = ("last", "best", "imagined", "imagined_last_model")
 
 
 class PolicySelection(TrainerHookBase):
@@ -20,6 +20,12 @@ class PolicySelection(TrainerHookBase):
     * ``"imagined"``: the same comparison over evaluations in the model
       (:class:`~sbrl.evaluation.ImaginedEvaluationHook`: imagined s_e and J), so the choice spends
       no real episode; ``evaluation`` is then that hook. The comparison itself is the same code.
+    * ``"imagined_last_model"``: as ``"imagined"`` while training, and every evaluated
+      iteration's weights are kept; :meth:`rescore` then measures them all again under the model
+      as it is at the end (fitted on all the data) with one seed for all, and takes the best by the
+      same comparison. Under ``"imagined"`` each iteration is scored by its own iteration's model,
+      and the first one, fitted on one batch, is the least reliable: on rocket (learned, seed 1)
+      it saw iteration 0 as 100% safe, which was 65.8% safe in reality.
 
     Registered at ``"post_steps_log"`` after a :class:`~sbrl.evaluation.SafetyEvaluationHook`,
     whose ``last`` evaluation it reads whenever that hook evaluated in the same iteration. The
@@ -59,6 +65,8 @@ class PolicySelection(TrainerHookBase):
         self.policy_state: dict | None = None
         self.barrier_state: dict | None = None
         self.history: list[dict] = []  # every evaluation compared: iteration, safe_rate, return_mean
+        self.candidates: list[dict] = []  # imagined_last_model: every evaluated iteration's weights
+        self.rescored: list[dict] = []  # imagined_last_model: the same comparison under the last model
 
     def _score(self, result) -> tuple:
         if result.safe_rate >= self.min_safe_rate:
@@ -72,6 +80,11 @@ class PolicySelection(TrainerHookBase):
         if evaluated:
             last = self.evaluation.last
             self.history.append({"iteration": iteration, "safe_rate": float(last.safe_rate), "return_mean": float(last.return_mean)})
+            if self.rule == "imagined_last_model":
+                self.candidates.append({
+                    "iteration": iteration, "policy": copy.deepcopy(self.policy.state_dict()),
+                    "barrier": copy.deepcopy(self.barrier.state_dict()),
+                })
         if self.rule == "last":
             take = True
         elif not evaluated:
@@ -86,6 +99,32 @@ class PolicySelection(TrainerHookBase):
             self.policy_state = copy.deepcopy(self.policy.state_dict())
             self.barrier_state = copy.deepcopy(self.barrier.state_dict())
         return {"selected_iteration": float(self.iteration)}
+
+    def rescore(self, seed: int) -> None:
+        """``imagined_last_model``: measure every kept iteration's policy with ``evaluation.measure(seed)`` and select again.
+
+        ``evaluation`` (an :class:`~sbrl.evaluation.ImaginedEvaluationHook`) measures with the model
+        as it is now, and the same ``seed`` for every candidate (the same start states and noise).
+        The comparison is :meth:`__call__`'s; the scores are kept in ``rescored``. The policy's
+        weights are those of the new choice afterwards.
+        """
+        if self.rule != "imagined_last_model":
+            raise RuntimeError(f"rescore is for the imagined_last_model rule; this selection's rule is {self.rule!r}.")
+        if not self.candidates:
+            raise RuntimeError("no iteration was evaluated yet: nothing to rescore.")
+        self.rescored, best = [], None
+        for candidate in self.candidates:
+            self.policy.load_state_dict(candidate["policy"])
+            self.evaluation.measure(seed)
+            result = self.evaluation.last
+            self.rescored.append({"iteration": candidate["iteration"], "safe_rate": float(result.safe_rate), "return_mean": float(result.return_mean)})
+            score = self._score(result)
+            if best is None or score > best[0]:
+                best = (score, candidate)
+        self.score, chosen = best
+        self.iteration = chosen["iteration"]
+        self.policy_state, self.barrier_state = chosen["policy"], chosen["barrier"]
+        self.policy.load_state_dict(self.policy_state)
 
     def restore(self) -> int:
         """Load the selected weights into the policy and barrier; returns the selected iteration."""
@@ -104,6 +143,7 @@ class PolicySelection(TrainerHookBase):
             "calls": self.calls, "iteration": self.iteration,
             "score": list(self.score) if self.score is not None else None,
             "policy": self.policy_state, "barrier": self.barrier_state, "history": list(self.history),
+            "candidates": list(self.candidates), "rescored": list(self.rescored),
         }
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -112,3 +152,5 @@ class PolicySelection(TrainerHookBase):
         self.score = tuple(state_dict["score"]) if state_dict["score"] is not None else None
         self.policy_state, self.barrier_state = state_dict["policy"], state_dict["barrier"]
         self.history = [dict(h) for h in state_dict["history"]]
+        self.candidates = [dict(c) for c in state_dict.get("candidates", [])]
+        self.rescored = [dict(r) for r in state_dict.get("rescored", [])]

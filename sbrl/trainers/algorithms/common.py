@@ -153,7 +153,7 @@ def attach_common_hooks(
     """Phase clock, training safety, replay buffer (if any), weight sync, evaluation, the algorithm's ``diagnostics``
     hooks, selection, progress and checkpoint hooks, in this order (the clock's end-of-iteration mark last).
 
-    ``selection.rule=imagined`` compares the evaluations of ``imagined`` (the algorithm's
+    ``selection.rule=imagined`` (and ``imagined_last_model``) compares the evaluations of ``imagined`` (the algorithm's
     :class:`~sbrl.evaluation.ImaginedEvaluationHook`, registered before the selection); an
     algorithm without a model has none, and its rule falls back to ``last`` (which also spends no
     real episode), as ``metrics.json``'s ``selection.rule`` then says."""
@@ -173,7 +173,7 @@ def attach_common_hooks(
         hook.clock = clock
         hook.register(trainer)
     rule, compared = cfg.selection.rule, evaluation
-    if rule == "imagined":
+    if rule in ("imagined", "imagined_last_model"):
         if imagined is None:
             rule = "last"
         else:
