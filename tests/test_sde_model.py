@@ -421,3 +421,60 @@ def test_the_clamp_box_makes_the_model_outside_s_its_value_at_the_edge():
     with torch.no_grad():
         torch.testing.assert_close(sde.drift(far, a), sde.drift(edge, a))
         torch.testing.assert_close(sde.diffusion(far), sde.diffusion(edge))
+
+
+@pytest.mark.parametrize("members", [1, 3])
+@pytest.mark.parametrize("control_affine", [True, False])
+def test_refitting_the_state_normalisation_keeps_the_function_and_unclamps_far_states(members, control_affine):
+    from sbrl.modules import NeuralSDEEnsemble
+
+    torch.manual_seed(0)
+    kwargs = dict(hidden=16, depth=2, control_affine=control_affine)
+    sde = NeuralSDE(3, 2, **kwargs) if members == 1 else NeuralSDEEnsemble(3, 2, members=members, **kwargs)
+    first = torch.randn(256, 3) * torch.tensor([1.0, 0.1, 2.0])
+    sde.fit_normalization(first, torch.randn(256, 2), first + 0.05, dt=0.1)
+    near, a = torch.randn(32, 3) * torch.tensor([1.0, 0.1, 2.0]) * 0.5, torch.randn(32, 2)   # within the old clip
+    far = torch.tensor([[0.0, 5.0, 0.0]])                                  # 50 standard deviations of the first data on s2
+    with torch.no_grad():
+        before = sde.drift(near, a), sde.diffusion(near)
+        far_before = sde.drift(far, a[:1])
+        sde.refit_state_normalization(torch.cat([first, torch.randn(256, 3) * torch.tensor([1.0, 3.0, 2.0])]))
+        torch.testing.assert_close(sde.drift(near, a), before[0], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(sde.diffusion(near), before[1], atol=1e-5, rtol=1e-4)
+        clipped_before = (far - first.mean(0)) / first.std(0)
+        assert float(clipped_before[0, 1]) > sde.input_clip, "the far state was beyond the old clip"
+        assert float(sde._state_input(far).abs().max()) < sde.input_clip, "and is inside the new one"
+        assert not torch.allclose(sde.drift(far, a[:1]), far_before), "so the model now reads it instead of the clamp's edge"
+    with pytest.raises(RuntimeError, match="fit_normalization first"):
+        NeuralSDE(3, 2).refit_state_normalization(first)
+
+
+def test_data_each_iteration_refits_the_state_normalisation_before_every_later_fit():
+    from sbrl.modules import DeterministicPolicy, SoftBarrier
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from sbrl.trainers import PhaseSizes, SoftBarrierStepper
+
+    def state_scales(normalization: str) -> list[torch.Tensor]:
+        real = make("sde2d", batch_size=8, seed=0)
+        model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), batch_size=None, seed=0)
+        policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+        rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+        rb.extend(collect_transitions(real, 800))
+        sizes = PhaseSizes(model_steps=5, model_normalization=normalization, barrier_steps=2, policy_steps=1,
+                           policy_batch_size=4, imagined_episodes=4)
+        stepper = SoftBarrierStepper(SDEModelLoss(model.sde, dt=model.dt), BarrierLoss(barrier, model, policy),
+                                     SoftBarrierPolicyLoss(policy, barrier, model, horizon=5), rb, sizes, seed=0)
+        scales = []
+        for spread in (1.0, 4.0):
+            wider = collect_transitions(real, 800)
+            wider["observation"] = wider["observation"] * spread
+            rb.extend(wider)
+            stepper.step(None, None)
+            scales.append(model.sde.state_norm.scale.clone())
+        return scales
+
+    frozen, refitted = state_scales("data"), state_scales("data_each_iteration")
+    torch.testing.assert_close(frozen[1], frozen[0])
+    assert bool((refitted[1] > 1.15 * refitted[0]).all()), "the second fit saw the wider states (those inside the model region)"
+    with pytest.raises(ValueError, match="model_normalization"):
+        PhaseSizes(model_normalization="each")

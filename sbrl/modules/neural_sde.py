@@ -218,6 +218,50 @@ class NeuralSDE(nn.Module):
         self.diffusion_scale.copy_((increments.std(0) / math.sqrt(dt)).clamp_min(self.diffusion_floor))
         self.normalization_fitted.fill_(True)
 
+    @torch.no_grad()
+    def refit_state_normalization(self, states: torch.Tensor) -> None:
+        """Refit the state input's normalisation on ``states`` without changing the function the weights compute.
+
+        The first layers that read the normalised state (the drift MLP's, the linear skip's and the
+        diffusion MLP's) are re-parametrised for the new mean and scale, so that drift and diffusion
+        are unchanged wherever neither the old nor the new ``input_clip`` binds; where the old clip
+        bound (states beyond ``input_clip`` standard deviations of the first data), the model now
+        sees them. The outputs' scales are left as fitted. For a loop whose policy moves away from
+        the first data: ``algo.loop.model_normalization=data_each_iteration``.
+
+        Example:
+            >>> sde = NeuralSDE(2, 1, hidden=8, depth=1)
+            >>> s, a = torch.randn(64, 2), torch.randn(64, 1)
+            >>> sde.fit_normalization(s, a, s + 0.1, dt=0.1)
+            >>> before = sde.drift(s, a)
+            >>> sde.refit_state_normalization(3 * s + 1)
+            >>> torch.allclose(sde.drift(s, a), before, atol=1e-5)
+            True
+        """
+        check_last_dim("states", states, self.state_dim)
+        check_finite("states", states)
+        if not bool(self.normalization_fitted):
+            raise RuntimeError("refit_state_normalization needs a fitted normalisation: call fit_normalization first.")
+        old_mean, old_scale = self.state_norm.mean.clone(), self.state_norm.scale.clone()
+        self.state_norm.fit(torch.maximum(torch.minimum(states, self.clamp_high), self.clamp_low))
+        ratio = self.state_norm.scale / old_scale                     # x_old = ratio * x_new + shift
+        shift = (self.state_norm.mean - old_mean) / old_scale
+        d = self.state_dim
+        for layer in self._state_input_layers():
+            weight, bias = layer.weight, layer.bias
+            if weight.dim() == 2:                                      # nn.Linear: y = W x + b, W (out, in)
+                bias.add_(weight[:, :d] @ shift)
+                weight[:, :d].mul_(ratio)
+            else:                                                      # EnsembleLinear: y = x W + b, W (E, in, out)
+                bias.add_((shift @ weight[:, :d, :]).unsqueeze(1))
+                weight[:, :d, :].mul_(ratio[None, :, None])
+
+    def _state_input_layers(self) -> list[nn.Module]:
+        """The layers whose input starts with the normalised state: the first of the drift and diffusion MLPs, and the skip."""
+        def first(net: nn.Module) -> nn.Module:
+            return next(m for m in net.modules() if m is not net and hasattr(m, "weight") and hasattr(m, "bias"))
+        return [first(self.drift_net), self.drift_skip, first(self.diffusion_net)]
+
     # -- coefficients ----------------------------------------------------------------------------
     def _check(self, state: torch.Tensor, action: torch.Tensor | None = None) -> None:
         check_last_dim("state", state, self.state_dim)

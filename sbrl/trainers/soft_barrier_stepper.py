@@ -46,7 +46,12 @@ class PhaseSizes:
         model_normalization: ``"data"``: the model's inputs are normalised by the first data it is
             fitted on (inside S with ``model_data="state_space"``); ``"state_space"``: by the box of
             S and the action bounds. On the reference controllers' data the first fits markedly
-            better (``benchmarks/model_quality.py``).
+            better (``benchmarks/model_quality.py``). ``"data_each_iteration"``: as ``"data"``, and
+            the state input's normalisation is refitted on all the replayed states (inside the
+            model's region) before every later fit, the weights re-parametrised so that the
+            model's function is unchanged (:meth:`~sbrl.modules.NeuralSDE.refit_state_normalization`):
+            states beyond ``input_clip`` standard deviations of the first data are then no longer
+            clamped.
         model_heldout_share: share of the replayed transitions held out of the model's fit for
             early stopping (:func:`~sbrl.trainers.model_phase.fit_model`; 0: none, every step runs).
         model_patience: held-out measurements (every 25 steps) without improvement before the fit stops.
@@ -113,7 +118,7 @@ class PhaseSizes:
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
             raise ValueError(f"model_region_margin={self.model_region_margin!r} is invalid: expected a number >= 0.")
         for name, choices in (
-            ("model_data", ("state_space", "all")), ("model_normalization", ("state_space", "data")),
+            ("model_data", ("state_space", "all")), ("model_normalization", ("state_space", "data", "data_each_iteration")),
             ("model_member_sampling", ("trajectory", "step")),
         ):
             if getattr(self, name) not in choices:
@@ -263,6 +268,12 @@ class SoftBarrierStepper(OptimizationStepper):
         """
         s, spec = self.sizes, self.model_env.safety_spec
         known, region = s.model_normalization == "state_space", self.model_region()
+        sde = self.model_loss.sde
+        if s.model_normalization == "data_each_iteration" and bool(sde.normalization_fitted):
+            data = self.replay_buffer[:]
+            if region is not None:
+                data = transitions_inside(data, self.model_loss, Box(*region))
+            sde.refit_state_normalization(self.model_loss.get_input(data, "observation").to(self.model_env.device))
         return fit_model(
             self.model_loss, self.replay_buffer, steps, batch_size, explode_factor=self.explode_factor,
             state_space=None if region is None else Box(*region),
