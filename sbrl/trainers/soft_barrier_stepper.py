@@ -51,7 +51,8 @@ class PhaseSizes:
             model's region) before every later fit, the weights re-parametrised so that the
             model's function is unchanged (:meth:`~sbrl.modules.NeuralSDE.refit_state_normalization`):
             states beyond ``input_clip`` standard deviations of the first data are then no longer
-            clamped.
+            clamped. Not reliable yet: on quadrotor seeds 0 and 2 and rocket seed 1 the later fits
+            got worse with it (the README's experiments).
         model_heldout_share: share of the replayed transitions held out of the model's fit for
             early stopping (:func:`~sbrl.trainers.model_phase.fit_model`; 0: none, every step runs).
         model_patience: held-out measurements (every 25 steps) without improvement before the fit stops.
