@@ -471,13 +471,10 @@ def test_data_each_iteration_refits_the_state_normalisation_before_every_later_f
             rb.extend(wider)
             stepper.step(None, None)
             scales.append(model.sde.state_norm.scale.clone())
-        state = stepper.model_optimizer.state
-        steps = (float(state[model.sde.drift_skip.weight]["step"]), float(state[model.sde.diffusion_net[0].weight]["step"]))
-        return scales, steps, float(state[model.sde.drift_net[-1].weight]["step"])
+        return scales
 
-    (frozen, *_), (refitted, steps, untouched) = state_scales("data"), state_scales("data_each_iteration")
+    frozen, refitted = state_scales("data"), state_scales("data_each_iteration")
     torch.testing.assert_close(frozen[1], frozen[0])
     assert bool((refitted[1] > 1.15 * refitted[0]).all()), "the second fit saw the wider states (those inside the model region)"
-    assert steps == (5.0, 5.0) and untouched == 10.0, "Adam's moments of the re-parametrised layers start again; the others carry on"
     with pytest.raises(ValueError, match="model_normalization"):
         PhaseSizes(model_normalization="each")

@@ -219,7 +219,7 @@ class NeuralSDE(nn.Module):
         self.normalization_fitted.fill_(True)
 
     @torch.no_grad()
-    def refit_state_normalization(self, states: torch.Tensor) -> list[nn.Parameter]:
+    def refit_state_normalization(self, states: torch.Tensor) -> None:
         """Refit the state input's normalisation on ``states`` without changing the function the weights compute.
 
         The first layers that read the normalised state (the drift MLP's, the linear skip's and the
@@ -227,16 +227,14 @@ class NeuralSDE(nn.Module):
         are unchanged wherever neither the old nor the new ``input_clip`` binds; where the old clip
         bound (states beyond ``input_clip`` standard deviations of the first data), the model now
         sees them. The outputs' scales are left as fitted. For a loop whose policy moves away from
-        the first data: ``algo.loop.model_normalization=data_each_iteration``. Returns the
-        re-parametrised parameters: an optimiser's moments for them belong to the old
-        parametrisation (drop them, ``optimizer.state.pop(p)``).
+        the first data: ``algo.loop.model_normalization=data_each_iteration``.
 
         Example:
             >>> sde = NeuralSDE(2, 1, hidden=8, depth=1)
             >>> s, a = torch.randn(64, 2), torch.randn(64, 1)
             >>> sde.fit_normalization(s, a, s + 0.1, dt=0.1)
             >>> before = sde.drift(s, a)
-            >>> changed = sde.refit_state_normalization(3 * s + 1)
+            >>> sde.refit_state_normalization(3 * s + 1)
             >>> torch.allclose(sde.drift(s, a), before, atol=1e-5)
             True
         """
@@ -248,7 +246,7 @@ class NeuralSDE(nn.Module):
         self.state_norm.fit(torch.maximum(torch.minimum(states, self.clamp_high), self.clamp_low))
         ratio = self.state_norm.scale / old_scale                     # x_old = ratio * x_new + shift
         shift = (self.state_norm.mean - old_mean) / old_scale
-        d, changed = self.state_dim, []
+        d = self.state_dim
         for layer in self._state_input_layers():
             weight, bias = layer.weight, layer.bias
             if weight.dim() == 2:                                      # nn.Linear: y = W x + b, W (out, in)
@@ -257,8 +255,6 @@ class NeuralSDE(nn.Module):
             else:                                                      # EnsembleLinear: y = x W + b, W (E, in, out)
                 bias.add_((shift @ weight[:, :d, :]).unsqueeze(1))
                 weight[:, :d, :].mul_(ratio[None, :, None])
-            changed += [weight, bias]
-        return changed
 
     def _state_input_layers(self) -> list[nn.Module]:
         """The layers whose input starts with the normalised state: the first of the drift and diffusion MLPs, and the skip."""

@@ -274,10 +274,7 @@ class SoftBarrierStepper(OptimizationStepper):
             data = self.replay_buffer[:]
             if region is not None:
                 data = transitions_inside(data, self.model_loss, Box(*region))
-            changed = sde.refit_state_normalization(self.model_loss.get_input(data, "observation").to(self.model_env.device))
-            optimizer = kwargs.get("optimizer")
-            for parameter in changed if optimizer is not None else ():   # Adam's moments of the old parametrisation
-                optimizer.state.pop(parameter, None)
+            sde.refit_state_normalization(self.model_loss.get_input(data, "observation").to(self.model_env.device))
         return fit_model(
             self.model_loss, self.replay_buffer, steps, batch_size, explode_factor=self.explode_factor,
             state_space=None if region is None else Box(*region),
