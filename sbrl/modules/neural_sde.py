@@ -227,7 +227,8 @@ class NeuralSDE(nn.Module):
         are unchanged wherever neither the old nor the new ``input_clip`` binds; where the old clip
         bound (states beyond ``input_clip`` standard deviations of the first data), the model now
         sees them. The outputs' scales are left as fitted. For a loop whose policy moves away from
-        the first data: ``algo.loop.model_normalization=data_each_iteration``.
+        the first data: :func:`~sbrl.trainers.fit_model`'s ``refit_state_input``
+        (``algo.loop.model_normalization=data_each_iteration``).
 
         Example:
             >>> sde = NeuralSDE(2, 1, hidden=8, depth=1)
@@ -243,7 +244,7 @@ class NeuralSDE(nn.Module):
         if not bool(self.normalization_fitted):
             raise RuntimeError("refit_state_normalization needs a fitted normalisation: call fit_normalization first.")
         old_mean, old_scale = self.state_norm.mean.clone(), self.state_norm.scale.clone()
-        self.state_norm.fit(torch.maximum(torch.minimum(states, self.clamp_high), self.clamp_low))
+        self.state_norm.fit(self._clamped(states.to(self.clamp_low)))
         ratio = self.state_norm.scale / old_scale                     # x_old = ratio * x_new + shift
         shift = (self.state_norm.mean - old_mean) / old_scale
         d = self.state_dim
@@ -270,8 +271,12 @@ class NeuralSDE(nn.Module):
             check_last_dim("action", action, self.action_dim)
             check_finite("action", action)
 
+    def _clamped(self, state: torch.Tensor) -> torch.Tensor:
+        """The raw state clamped into the clamp box (``fit_normalization``'s ``clamp_box``; no clamp without one)."""
+        return torch.maximum(torch.minimum(state, self.clamp_high), self.clamp_low)
+
     def _state_input(self, state: torch.Tensor) -> torch.Tensor:
-        s = self.state_norm(torch.maximum(torch.minimum(state, self.clamp_high), self.clamp_low))
+        s = self.state_norm(self._clamped(state))
         return s if self.input_clip is None else s.clamp(-self.input_clip, self.input_clip)
 
     def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -100,6 +100,7 @@ def fit_model(
     lr: float = 1e-3,
     scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
     refit_normalization: bool | None = None,
+    refit_state_input: bool = False,
     explode_factor: float = 1e3,
     progress: bool = False,
     state_space=None,
@@ -116,7 +117,10 @@ def fit_model(
     state across calls, or let this create an Adam with ``lr``. The model's normalisations are
     fitted on the training transitions first when ``refit_normalization`` is ``True``, or, by
     default (``None``), only if they were never fitted (``sde.normalization_fitted``): refitting
-    later moves the function the trained weights compute. ``state_box`` and ``action_box``
+    later moves the function the trained weights compute. ``refit_state_input`` refits only the
+    state input's normalisation of an already fitted model, on the training transitions and the
+    held-out ones, and keeps the function
+    (:meth:`~sbrl.modules.NeuralSDE.refit_state_normalization`). ``state_box`` and ``action_box``
     (``(low, high)``: the box of S, the action bounds) make the inputs' normalisations those known
     boxes instead of the data's, and ``clamp_box`` clamps the model's state input into a box (see
     :meth:`~sbrl.modules.NeuralSDE.fit_normalization`).
@@ -145,6 +149,7 @@ def fit_model(
         lr: learning rate of the default optimiser.
         scheduler: a learning-rate scheduler of ``optimizer``, stepped after every step.
         refit_normalization: fit the normalisations on the training transitions first (see above).
+        refit_state_input: refit the fitted state input's normalisation, keeping the function (see above).
         explode_factor: divergence threshold (see above).
         progress: show a tqdm bar.
         state_space: S; transitions leaving it are dropped (see above). ``None``: all are used.
@@ -188,6 +193,9 @@ def fit_model(
             loss.get_input(everything, "next_observation"), loss.dt, state_box=state_box, action_box=action_box,
             clamp_box=clamp_box,
         )
+    elif refit_state_input:
+        seen = buffer[:] if data is None else data if heldout is None else torch.cat([data, heldout])
+        sde.refit_state_normalization(loss.get_input(seen, "observation"))
     if optimizer is None:
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
     result = FitResult()

@@ -48,7 +48,7 @@ class PhaseSizes:
             S and the action bounds. On the reference controllers' data the first fits markedly
             better (``benchmarks/model_quality.py``). ``"data_each_iteration"``: as ``"data"``, and
             the state input's normalisation is refitted on all the replayed states (inside the
-            model's region) before every later fit, the weights re-parametrised so that the
+            model's region) before every later fit (``fit_model``'s ``refit_state_input``), the weights re-parametrised so that the
             model's function is unchanged (:meth:`~sbrl.modules.NeuralSDE.refit_state_normalization`):
             states beyond ``input_clip`` standard deviations of the first data are then no longer
             clamped. Not reliable yet: on quadrotor seeds 0 and 2 and rocket seed 1 the later fits
@@ -269,18 +269,13 @@ class SoftBarrierStepper(OptimizationStepper):
         """
         s, spec = self.sizes, self.model_env.safety_spec
         known, region = s.model_normalization == "state_space", self.model_region()
-        sde = self.model_loss.sde
-        if s.model_normalization == "data_each_iteration" and bool(sde.normalization_fitted):
-            data = self.replay_buffer[:]
-            if region is not None:
-                data = transitions_inside(data, self.model_loss, Box(*region))
-            sde.refit_state_normalization(self.model_loss.get_input(data, "observation").to(self.model_env.device))
         return fit_model(
             self.model_loss, self.replay_buffer, steps, batch_size, explode_factor=self.explode_factor,
             state_space=None if region is None else Box(*region),
             state_box=spec.state_box() if known else None,
             action_box=(self.model_env.action_low, self.model_env.action_high) if known else None,
-            clamp_box=region, heldout_share=s.model_heldout_share, patience=s.model_patience,
+            clamp_box=region, refit_state_input=s.model_normalization == "data_each_iteration",
+            heldout_share=s.model_heldout_share, patience=s.model_patience,
             **kwargs,
         )
 
