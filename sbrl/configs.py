@@ -163,6 +163,10 @@ class SoftBarrierNetworks:
     # algo.loop.model_normalization=data, half-widths of S with state_space
     model_input_clip: float = 6.0
     model_members: int = 1          # > 1: a NeuralSDEEnsemble of that many members (algo.loop.model_member_sampling, model_pessimistic)
+    # true: the system's kinematics (r_dot = v, the quaternion's turn; ControlSystem.kinematics) as the
+    # model drift's prior, the networks learn the rest (NeuralSDE's drift_prior), and the model env
+    # projects its states as the system does (the unit quaternion; SDEModelEnv's project); false: all learned
+    model_kinematics: bool = False
     barrier_hidden: int = 64
     barrier_depth: int = 3
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier

@@ -136,3 +136,48 @@ def test_ensemble_loss_scores_the_members_mean_and_checkpoints(tmp_path):
     other.load_state_dict(torch.load(tmp_path / "m.pt", weights_only=True))
     with torch.no_grad():
         torch.testing.assert_close(other.member_transition(batch["observation"], batch["action"], real.system.dt)[0], means)
+
+
+def _disagreement_loss(weight, members=3, seed=0):
+    from sbrl.modules import DeterministicPolicy
+    from sbrl.objectives import SoftBarrierPolicyLoss
+
+    torch.manual_seed(seed)
+    real = make("sde2d")
+    sde = NeuralSDEEnsemble(2, 1, members=members, hidden=16, depth=1) if members > 1 else NeuralSDE(2, 1, hidden=16, depth=1)
+    model = SDEModelEnv.from_env(real, sde, batch_size=None, seed=0)
+    policy = DeterministicPolicy.from_env(real, hidden=8)
+    barrier = SoftBarrier.from_spec(real.safety_spec, hidden=8)
+    loss = SoftBarrierPolicyLoss(policy, barrier, model, horizon=5, return_scale=1.0, disagreement_weight=weight)
+    return real, model, policy, loss
+
+
+def test_the_disagreement_penalty_is_the_discounted_spread_and_steers_the_policy_to_agreement():
+    from tensordict import TensorDict
+
+    real, model, policy, loss = _disagreement_loss(2.0)
+    start = TensorDict({"observation": real.safety_spec.sample_initial(32)}, [32])
+    model.set_seed(3)
+    out = loss(start)
+    model.set_seed(3)
+    traj = model.imagine(policy, start["observation"], 5)
+    means, _ = model.member_transitions(traj["observation"], traj["action"])
+    expected = 2.0 * means.std(0, unbiased=False).norm(dim=-1).sum(-1).mean()
+    torch.testing.assert_close(out["loss_disagreement"], expected.detach(), rtol=1e-4, atol=1e-6)
+    # descending L_D alone lowers the members' spread where the policy goes
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-2)
+    first = float(out["loss_disagreement"].detach())
+    for _ in range(60):
+        model.set_seed(3)
+        optimizer.zero_grad()
+        loss(start)["loss_disagreement"].backward()
+        optimizer.step()
+    model.set_seed(3)
+    assert float(loss(start)["loss_disagreement"].detach()) < 0.7 * first
+    off = _disagreement_loss(0.0)[3]
+    assert float(off(start)["loss_disagreement"]) == 0.0
+
+
+def test_the_disagreement_penalty_needs_an_ensemble():
+    with pytest.raises(ValueError, match="disagreement_weight=1.0 needs an ensemble model"):
+        _disagreement_loss(1.0, members=1)

@@ -80,6 +80,10 @@ class Cartpole(ControlSystem):
             theta_ddot = -theta_ddot
         return torch.stack((x_dot, theta_dot, x_ddot, theta_ddot), dim=-1)
 
+    def kinematics(self, state):
+        """``(x_dot, theta_dot, 0, 0)``: the cart and the pole move with their own velocities."""
+        return torch.cat((state[..., 2:4], torch.zeros_like(state[..., 2:4])), dim=-1)
+
     def task_metrics(self, states: torch.Tensor) -> dict:
         """``cartpole_balance``: |theta| over the last 10 steps of each trajectory, and the share balanced (below 0.1 rad).
 

@@ -168,3 +168,17 @@ class RigidBodySystem(ControlSystem):
 
     def project(self, state):
         return normalize_quaternion(state)
+
+    def kinematics(self, state):
+        """``(v, 0, 1/2 q (x) (0, w), 0)``: the position moves with the velocity, the attitude with the rates.
+
+        Example:
+            >>> from sbrl.envs.rocket import Rocket
+            >>> s = torch.zeros(1, 13); s[0, 3:6] = torch.tensor([1.0, 2.0, 3.0]); s[0, 6] = 1.0
+            >>> Rocket().kinematics(s)[0, :6].tolist()
+            [1.0, 2.0, 3.0, 0.0, 0.0, 0.0]
+        """
+        derivative = torch.zeros_like(state)
+        derivative[..., 0:3] = state[..., 3:6]
+        derivative[..., 6:10] = quat_derivative(state[..., 6:10], state[..., 10:13])
+        return derivative

@@ -71,6 +71,11 @@ class SDEModelEnv(ModelBasedEnvBase):
         member_sampling (str): ``"trajectory"`` (default) or ``"step"``: how an ensemble's member is
             drawn in :meth:`imagine` (ignored for a single SDE).
         pessimistic (bool): the barrier's expectation takes the worst member (see above). Default ``False``.
+        project (callable, optional): maps each next state back onto the state's manifold (a
+            system's :meth:`~sbrl.envs.ControlSystem.project`: the unit quaternion), after every
+            step and on :meth:`transition`'s mean; a model whose drift takes the kinematics as its
+            prior needs it, since the Euler step of ``q_dot = 1/2 q (x) (0, w)`` lengthens ``q``.
+            ``None``: the model's states as integrated. Default ``None``.
 
     Example:
         >>> from sbrl.envs import make
@@ -98,8 +103,11 @@ class SDEModelEnv(ModelBasedEnvBase):
         process_noise: bool = True,
         member_sampling: str = "trajectory",
         pessimistic: bool = False,
+        project=None,
     ):
         check_sde_interface(sde)
+        if project is not None and not callable(project):
+            raise TypeError(f"project must be a callable state -> state (a system's project) or None, got {type(project).__name__}.")
         if not isinstance(safety_spec, SafetySpec):
             raise TypeError(f"safety_spec must be a SafetySpec, got {type(safety_spec).__name__}.")
         if safety_spec.state_dim != sde.state_dim:
@@ -127,6 +135,7 @@ class SDEModelEnv(ModelBasedEnvBase):
             raise ValueError(f"member_sampling={member_sampling!r} is unknown; choose one of {MEMBER_SAMPLING}.")
         self.member_sampling = member_sampling
         self.pessimistic = check_bool("pessimistic", pessimistic)
+        self.project = project
         self.rng = torch.Generator(device=self.device)
         seed_generator(self.rng, seed)
         self._make_specs()
@@ -161,7 +170,7 @@ class SDEModelEnv(ModelBasedEnvBase):
             self.sde, safety_spec, self.action_low, self.action_high, self.dt, self.horizon,
             batch_size=self.batch_size, device=self.device, seed=seed,
             substeps=self.substeps, solver=self.solver, process_noise=self.process_noise,
-            member_sampling=self.member_sampling, pessimistic=self.pessimistic,
+            member_sampling=self.member_sampling, pessimistic=self.pessimistic, project=self.project,
         )
 
     def transition(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -177,7 +186,7 @@ class SDEModelEnv(ModelBasedEnvBase):
             means, stds = self.member_transitions(state, action)
             return means.mean(0), ((stds**2).mean(0) + means.var(0, unbiased=False)).sqrt()
         action = self._clip(action)
-        mean = state + self.sde.drift(state, action) * self.dt
+        mean = self._projected(state + self.sde.drift(state, action) * self.dt)
         if not self.process_noise:
             return mean, torch.zeros_like(mean)
         return mean, self.sde.diffusion(state) * math.sqrt(self.dt)
@@ -194,7 +203,7 @@ class SDEModelEnv(ModelBasedEnvBase):
             mean, std = self.transition(state, action)
             return mean.unsqueeze(0), std.unsqueeze(0)
         mean, std = self.sde.member_transition(state, action, self.dt)
-        return mean, (std if self.process_noise else torch.zeros_like(std))
+        return self._projected(mean), (std if self.process_noise else torch.zeros_like(std))
 
     def draw_members(self, batch) -> torch.Tensor:
         """A member index per state of ``batch`` (shape), from this env's generator."""
@@ -242,8 +251,11 @@ class SDEModelEnv(ModelBasedEnvBase):
                 return self.next_state(state, action, fused)
         z = self._draw_noise(state)
         if fused and self.solver == "euler":
-            return euler_maruyama(self.sde, state, action, self.dt, z)
-        return sdeint_step(self.sde, state, action, self.dt, z, solver=self.solver)
+            return self._projected(euler_maruyama(self.sde, state, action, self.dt, z))
+        return self._projected(sdeint_step(self.sde, state, action, self.dt, z, solver=self.solver))
+
+    def _projected(self, state: torch.Tensor) -> torch.Tensor:
+        return state if self.project is None else self.project(state)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("observation")

@@ -91,6 +91,17 @@ class ControlSystem(nn.Module):
         """Map a state back onto its manifold after a step (identity unless overridden)."""
         return state
 
+    def kinematics(self, state: torch.Tensor) -> torch.Tensor | None:
+        """The part of ``f`` that is kinematics, not physics, shape ``(*batch, state_dim)``; ``None`` if the system has none.
+
+        Kinematics are the relations a state's own definition fixes (the derivative of a position
+        is the velocity in the same state, a quaternion turns with the body rates), known without
+        knowing a mass, a force or a coefficient; the other coordinates read 0. A learned model
+        can take them as its drift's prior (:class:`~sbrl.modules.NeuralSDE`'s ``drift_prior``)
+        and learn only the rest. ``None`` here: no coordinate of the base class is kinematic.
+        """
+        return None
+
     @property
     def step_noise_std(self) -> torch.Tensor:
         """Std of the noise one control step adds to each coordinate: ``sigma * sqrt(dt)``."""

@@ -107,6 +107,12 @@ class NeuralSDE(nn.Module):
             it enters the networks, so that the drift and diffusion stay bounded far from the data
             instead of extrapolating (without it imagined cartpole rollouts ran away and the policy
             loss exploded; regression test in ``tests/test_train.py``). ``None``: no clamp. Default 6.
+        drift_prior (callable, optional): known structure of the drift, ``prior(s) -> (*batch,
+            state_dim)`` (a system's :meth:`~sbrl.envs.ControlSystem.kinematics`): the drift is
+            ``prior(s) + `` the networks' output, the networks learn only the rest, and the output
+            scale is fitted on what the prior leaves of the data's velocities. The prior reads the
+            raw state, so neither clamp touches it. It is not a submodule: checkpoints hold only
+            the networks, and a loaded model needs the same prior. ``None``: no prior. Default ``None``.
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
@@ -134,8 +140,12 @@ class NeuralSDE(nn.Module):
         activation: type[nn.Module] = nn.SiLU,
         control_affine: bool = True,
         input_clip: float | None = 6.0,
+        drift_prior=None,
     ):
         super().__init__()
+        if drift_prior is not None and not callable(drift_prior):
+            raise TypeError(f"drift_prior must be a callable state -> drift (a system's kinematics) or None, got {type(drift_prior).__name__}.")
+        self.drift_prior = drift_prior
         self.input_clip = None if input_clip is None else check_positive_float("input_clip", input_clip)
         self.state_dim = check_positive_int("state_dim", state_dim)
         self.action_dim = check_positive_int("action_dim", action_dim)
@@ -213,7 +223,8 @@ class NeuralSDE(nn.Module):
             check_last_dim("clamp_box high", high, self.state_dim)
             self.clamp_low.copy_(low)
             self.clamp_high.copy_(high)
-        increments = (next_states - states).reshape(-1, self.state_dim)
+        # what the drift prior leaves of the increments: the networks' share
+        increments = (next_states - states - self._prior(states) * dt).reshape(-1, self.state_dim)
         self.velocity_norm.fit(increments / dt)
         self.diffusion_scale.copy_((increments.std(0) / math.sqrt(dt)).clamp_min(self.diffusion_floor))
         self.normalization_fitted.fill_(True)
@@ -279,6 +290,10 @@ class NeuralSDE(nn.Module):
         s = self.state_norm(self._clamped(state))
         return s if self.input_clip is None else s.clamp(-self.input_clip, self.input_clip)
 
+    def _prior(self, state: torch.Tensor) -> torch.Tensor | float:
+        """The drift prior at the raw ``state`` (0 without one)."""
+        return 0.0 if self.drift_prior is None else self.drift_prior(state)
+
     def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``f(s, a)``, shape ``(*batch, state_dim)``."""
         s, a = self._state_input(state), self.action_norm(action)
@@ -290,7 +305,7 @@ class NeuralSDE(nn.Module):
             raw = f0 + (gain @ a.unsqueeze(-1)).squeeze(-1)
         else:
             raw = self.drift_net(x)
-        return self.velocity_norm.denormalize(raw + self.drift_skip(x))
+        return self._prior(state) + self.velocity_norm.denormalize(raw + self.drift_skip(x))
 
     def diffusion(self, state: torch.Tensor) -> torch.Tensor:
         """``g(s) > 0`` (zeros in deterministic mode), shape ``(*batch, state_dim)``."""

@@ -94,9 +94,17 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
       reads on S's face. On rocket the fastest landings left S's velocity box (speeds to 13 against
       10), the barrier read 1 there, and every bound of the exact-model run was 0.
 
+    * ``L_D`` (``disagreement_weight``, ensembles only): the model's disagreement as a cost, the
+      reward penalty of MOPO (Yu et al., 2020): at every imagined step, ``u(s, a)`` is the norm
+      of the members' spread (std) of their predicted next-state means, in state units (the
+      ``model/disagreement`` the loop logs), and ``L_D = disagreement_weight * sum_t gamma^t u_t /
+      J_scale`` (averaged over the rollouts), so the reward becomes ``r - disagreement_weight * u``:
+      the policy is kept where the members agree, away from the states where it could exploit one
+      member's error.
+
     Keys (:meth:`set_keys`): ``observation``: the start states (any batch shape, usually S0 samples).
 
-    Returns ``loss_return``, ``loss_eta``, ``loss_lie``, ``loss_state_space`` (their sum is the
+    Returns ``loss_return``, ``loss_eta``, ``loss_lie``, ``loss_state_space``, ``loss_disagreement`` (their sum is the
     objective) and the detached ``imagined_return`` (mean undiscounted return), ``eta_traj`` and
     ``lie_max``.
 
@@ -130,6 +138,8 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         lie_states (int, optional): imagined states drawn for ``L_lie`` at each call (see above);
             ``None`` (default): all of them. ``lie_max`` is then the largest increase over the
             drawn states.
+        disagreement_weight (float >= 0): the weight of ``L_D`` (see above), in reward units per
+            state unit; it needs an ensemble model (``model_env.members > 1``). Default 0 (off).
 
     Example:
         >>> from sbrl.envs import SDEModelEnv, make
@@ -156,7 +166,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_return", "loss_eta", "loss_lie", "loss_state_space", "imagined_return", "eta_traj", "lie_max"]
+    out_keys = ["loss_return", "loss_eta", "loss_lie", "loss_state_space", "loss_disagreement", "imagined_return", "eta_traj", "lie_max"]
 
     def __init__(
         self,
@@ -180,6 +190,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         state_space_margin: float = 0.0,
         lie_states: int | None = None,
         unsafe_edge: float | None = None,
+        disagreement_weight: float = 0.0,
     ):
         super().__init__()
         self._set_in_keys()
@@ -217,6 +228,12 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         self.state_space_margin = float(state_space_margin)
         self.lie_states = None if lie_states is None else check_positive_int("lie_states", lie_states)
         self.unsafe_edge = None if unsafe_edge is None else check_positive_float("unsafe_edge", unsafe_edge)
+        self.disagreement_weight = check_weight("disagreement_weight", disagreement_weight)
+        if self.disagreement_weight and int(getattr(model_env, "members", 1)) < 2:
+            raise ValueError(
+                f"disagreement_weight={disagreement_weight!r} needs an ensemble model (members > 1), but the model env has "
+                f"{int(getattr(model_env, 'members', 1))} member; set it to 0, or use an ensemble (algo.networks.model_members=5)."
+            )
 
     def effective_horizon(self) -> float:
         """The steps the return sums over: ``horizon``, or with a value network ``min(model horizon, 1 / (1 - gamma))``."""
@@ -262,6 +279,15 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         excess = torch.relu((states - (low + high) / 2).abs() - (1 - self.state_space_margin) * half) / half
         return self.state_space_weight * excess.sum(-1).mean()
 
+    def _disagreement_term(self, traj: TensorDictBase) -> torch.Tensor:
+        """``L_D``: the discounted sum of the members' disagreement along the imagined rollouts, over ``J_scale``."""
+        if not self.disagreement_weight:
+            return self.return_scale.new_zeros(())
+        means, _ = self.model_env.member_transitions(traj.get("observation"), traj.get("action"))   # (E, N, T, d)
+        spread = (means.var(0, unbiased=False).sum(-1) + 1e-12).sqrt()                             # (N, T)
+        penalty = (spread * self.discount.to(spread)).sum(-1).mean()
+        return self.disagreement_weight * penalty / self.return_scale
+
     def _lie_inputs(self, visited: torch.Tensor) -> torch.Tensor:
         """The states of ``L_lie``: all of ``visited`` ``(n, d)``, or ``lie_states`` of them drawn without replacement."""
         if self.lie_states is None or self.lie_states >= visited.shape[0]:
@@ -281,6 +307,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
             discounted = self._return(rewards, traj.get(("next", "observation")))
             states = torch.cat((start.unsqueeze(1), traj.get(("next", "observation"))), 1)  # (N, T+1, d)
             b = self.barrier.value(states)
+            disagreement = self._disagreement_term(traj)
             increase, _, outside = supermartingale_increase(
                 self.barrier.value, self.model_env, self.policy,
                 self._lie_inputs(traj.get("observation").detach().reshape(-1, start.shape[-1])), self.expectation,
@@ -292,6 +319,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
                 "loss_eta": self.eta_weight * self._eta_term(b, states),
                 "loss_lie": self.lie_weight * lie,
                 "loss_state_space": self._state_space_term(states),
+                "loss_disagreement": disagreement,
                 "imagined_return": rewards.detach().sum(-1).mean(),
                 "eta_traj": b.detach().max(),
                 "lie_max": masked_max(increase.detach().squeeze(-1), outside),

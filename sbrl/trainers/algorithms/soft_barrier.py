@@ -140,7 +140,7 @@ class SoftBarrierAlgorithm:
                 "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
             )
         for key, value in algo.networks.items():
-            if key not in ("barrier_pin_unsafe", "model_input_clip", "policy_features", "policy_init"):
+            if key not in ("barrier_pin_unsafe", "model_input_clip", "model_kinematics", "policy_features", "policy_init"):
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
@@ -184,6 +184,13 @@ class SoftBarrierAlgorithm:
             model_env, model_loss = KnownModelEnv.from_env(real, batch_size=None, device=device, seed=model_seed), None
         else:
             sizes_of = dict(hidden=net.model_hidden, depth=net.model_depth, input_clip=net.model_input_clip)
+            if net.model_kinematics:
+                if system.kinematics(torch.zeros(1, system.state_dim, device=device)) is None:
+                    raise ValueError(
+                        f"algo.networks.model_kinematics=true, but the system {system.name!r} defines no kinematics "
+                        "(ControlSystem.kinematics returns None); set it to false, or define kinematics on the system."
+                    )
+                sizes_of["drift_prior"] = system.kinematics
             if net.model_members == 1:
                 sde = NeuralSDE(system.state_dim, system.action_dim, **sizes_of).to(device)
             else:
@@ -191,6 +198,7 @@ class SoftBarrierAlgorithm:
             model_env = SDEModelEnv.from_env(
                 real, sde, batch_size=None, device=device, seed=model_seed,
                 member_sampling=algo.loop.model_member_sampling, pessimistic=algo.loop.model_pessimistic,
+                project=system.project if net.model_kinematics else None,
             )
             model_loss = SDEModelLoss(sde, dt=model_env.dt)
         features = make_input_features(net.policy_features, system)
