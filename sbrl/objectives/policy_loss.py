@@ -104,9 +104,9 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
 
     Keys (:meth:`set_keys`): ``observation``: the start states (any batch shape, usually S0 samples).
 
-    Returns ``loss_return``, ``loss_eta``, ``loss_lie``, ``loss_state_space``, ``loss_disagreement`` (their sum is the
-    objective) and the detached ``imagined_return`` (mean undiscounted return), ``eta_traj`` and
-    ``lie_max``.
+    Returns ``loss_return``, ``loss_eta``, ``loss_lie``, ``loss_state_space``,
+    ``loss_disagreement`` (their sum is the objective) and the detached ``imagined_return`` (mean
+    undiscounted return), ``eta_traj`` and ``lie_max``.
 
     Args:
         policy: a TensorDict policy ``observation`` -> ``action`` (e.g. :class:`~sbrl.modules.DeterministicPolicy`).
