@@ -205,6 +205,18 @@ class SDEModelEnv(ModelBasedEnvBase):
         mean, std = self.sde.member_transition(state, action, self.dt)
         return self._projected(mean), (std if self.process_noise else torch.zeros_like(std))
 
+    def member_spread(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The members' disagreement at ``(s, a)``: the norm of the members' std of their step means, ``(*batch,)``, in state units.
+
+        It is ``std_e(mean_e).norm(dim=-1)``, written as a norm of the deviations so that its
+        gradient stays finite where the members agree (0 for a single SDE). The loop logs its mean
+        where the policy goes (``model/disagreement``); the policy loss can penalise it
+        (:class:`~sbrl.objectives.SoftBarrierPolicyLoss`'s ``disagreement_weight``).
+        """
+        means, _ = self.member_transitions(state, action)
+        deviations = means - means.mean(0, keepdim=True)
+        return torch.linalg.vector_norm(deviations, dim=(0, -1)) / math.sqrt(means.shape[0])
+
     def draw_members(self, batch) -> torch.Tensor:
         """A member index per state of ``batch`` (shape), from this env's generator."""
         return torch.randint(self.members, tuple(batch), generator=self.rng, device=self.device)

@@ -283,8 +283,7 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
         """``L_D``: the discounted sum of the members' disagreement along the imagined rollouts, over ``J_scale``."""
         if not self.disagreement_weight:
             return self.return_scale.new_zeros(())
-        means, _ = self.model_env.member_transitions(traj.get("observation"), traj.get("action"))   # (E, N, T, d)
-        spread = (means.var(0, unbiased=False).sum(-1) + 1e-12).sqrt()                             # (N, T)
+        spread = self.model_env.member_spread(traj.get("observation"), traj.get("action"))         # (N, T)
         penalty = (spread * self.discount.to(spread)).sum(-1).mean()
         return self.disagreement_weight * penalty / self.return_scale
 

@@ -287,8 +287,7 @@ class SoftBarrierStepper(OptimizationStepper):
         """The ensemble's disagreement where the policy goes: the mean over imagined states of the
         norm of the members' spread (std) of the predicted next-state mean, in state units."""
         states = imagined_states(self.model_env, self.policy_loss.policy, episodes)
-        means, _ = self.model_env.member_transitions(states, policy_action(self.policy_loss.policy, states))
-        return float(means.std(0, unbiased=False).norm(dim=-1).mean())
+        return float(self.model_env.member_spread(states, policy_action(self.policy_loss.policy, states)).mean())
 
     def model_region(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The box the model is fitted in (``None`` with ``model_data="all"``)."""
