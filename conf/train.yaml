@@ -7,8 +7,8 @@ defaults:
   - env: sde2d              # conf/env/<system>.yaml: the real env and the run's real-data budget
   - algo: soft_barrier      # conf/algo/<method>.yaml: the method's weights, loop and network sizes, final measurement
   - logger: csv             # TorchRL's logger configs: csv (default), tensorboard, wandb; or none
+  - _self_                  # this file's settings; the tuning below may refine them for one method and system
   - optional tuning: ${algo}_${env}   # conf/tuning/<algo>_<env>.yaml: a method's settings for one system
-  - _self_
 
 # ---- run ----
 seed: 0                     # seeds everything: networks, real data, model noise, evaluations

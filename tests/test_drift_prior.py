@@ -96,7 +96,7 @@ def test_model_kinematics_reaches_the_model(tmp_path):
     s = torch.zeros(1, 13)
     s[0, 3], s[0, 6] = 2.0, 1.0
     assert float(run.model_loss.sde.drift_prior(s)[0, 0]) == 2.0
-    plain, _ = build_run(train_config("env=rocket"), tmp_path)
+    plain, _ = build_run(train_config("env=rocket", "algo.networks.model_kinematics=false"), tmp_path)
     assert plain.model_loss.sde.drift_prior is None
 
 

@@ -40,6 +40,21 @@ def test_default_config_trains_sde2d_with_the_soft_barrier():
     assert cfg.final.episodes == 500 and cfg.selection.rule == "imagined"
 
 
+def test_a_tuning_file_refines_the_run_settings_and_the_command_line_still_wins():
+    """conf/tuning/<algo>_<env>.yaml comes after train.yaml in the defaults list: rocket's tuning sets the selection rule."""
+    def composed(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+            return compose("train", overrides=list(overrides))
+
+    rocket = composed("env=rocket")
+    assert rocket.selection.rule == "imagined_last_model" and rocket.env.iterations == 24
+    assert rocket.algo.networks.model_kinematics and rocket.algo.networks.model_hidden == 256
+    assert composed("env=rocket", "selection.rule=best", "env.iterations=3").selection.rule == "best"
+    assert composed("env=rocket", "env.iterations=3").env.iterations == 3
+    # the tuning is the soft barrier's: the baselines on rocket keep train.yaml's rule and the env's budget
+    assert composed("env=rocket", "algo=ppo").selection.rule == "imagined" and composed("env=rocket", "algo=ppo").env.iterations == 8
+
+
 def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
     metrics = run_training(train_config("plots=true"), tmp_path)
     saved = json.loads((tmp_path / "metrics.json").read_text())

@@ -1,8 +1,16 @@
 # @package _global_
 # the soft barrier's loop on rocket (what differs from sde2d's defaults)
+env:
+  iterations: 24              # 61,440 real steps: J -165.3 / -111.2 / -133.1 after 16 iterations, -108.8 / -108.8 / -109.9 after 24
 algo:
   networks:
     policy_features: body_frame   # position, velocity and gravity also in the body frame (sbrl.control.BodyFrameFeatures)
+    # the world model (README, results: rocket): r_dot = v and the quaternion's turn as the drift's prior, a
+    # drift MLP of width 256 (it halves the velocities' NLL gap offline) and inputs normalised by S's box.
+    # Seeds 0-2 with all of this: J -108.8 / -108.8 / -109.9, 100% safe, bounds 98.5% (the PD: -119.8;
+    # width 128, data normalisation, 200 model steps, 8 iterations: -191.4 / -578.2 at 66% safe / -1044.1)
+    model_kinematics: true
+    model_hidden: 256
   barrier:
     initial_loss: log             # -log(1 - B) on S0: keeps the barrier out of saturation at B = 1
   policy:
@@ -15,3 +23,9 @@ algo:
   loop:
     policy_steps: 100
     policy_lr: 3.0e-3
+    model_normalization: state_space
+    model_steps: 400              # 1500 was worse on seed 0 (J -668 against -188 at the 10th iteration)
+# every iteration's policy scored again under the last model: under `imagined` the first models, fitted
+# on one batch, chose iteration 0 on seeds 0 and 2 of the 256-wide model (J -785 and -799)
+selection:
+  rule: imagined_last_model
