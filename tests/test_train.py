@@ -52,7 +52,8 @@ def test_a_tuning_file_refines_the_run_settings_and_the_command_line_still_wins(
     assert composed("env=rocket", "selection.rule=best", "env.iterations=3").selection.rule == "best"
     assert composed("env=rocket", "env.iterations=3").env.iterations == 3
     # the tuning is the soft barrier's: the baselines on rocket keep train.yaml's rule and the env's budget
-    assert composed("env=rocket", "algo=ppo").selection.rule == "imagined" and composed("env=rocket", "algo=ppo").env.iterations == 8
+    baseline = composed("env=rocket", "algo=ppo")
+    assert baseline.selection.rule == "imagined" and baseline.env.iterations == 8
 
 
 def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):

@@ -48,7 +48,7 @@ class PhaseSizes:
             S and the action bounds. On the reference controllers' data the first fits markedly
             better (``benchmarks/model_quality.py``) when the networks must learn r_dot = v; with
             the kinematics prior (``algo.networks.model_kinematics``) the second is what the
-            quadrotor's tuning uses: a first batch of narrow spread (a quaternion component's std
+            quadrotor's and the rocket's tunings use: a first batch of narrow spread (a quaternion component's std
             0.008) then no longer fixes a clamp box that the later policies leave. ``"data_each_iteration"``: as ``"data"``, and
             the state input's normalisation is refitted on all the replayed states (inside the
             model's region) before every later fit (``fit_model``'s ``refit_state_input``), the weights re-parametrised so that the
