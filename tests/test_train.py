@@ -49,11 +49,12 @@ def test_a_tuning_file_refines_the_run_settings_and_the_command_line_still_wins(
     rocket = composed("env=rocket")
     assert rocket.selection.rule == "imagined_last_model" and rocket.env.iterations == 24
     assert rocket.algo.networks.model_kinematics and rocket.algo.networks.model_hidden == 256
-    assert composed("env=rocket", "selection.rule=best", "env.iterations=3").selection.rule == "best"
-    assert composed("env=rocket", "env.iterations=3").env.iterations == 3
-    # the tuning is the soft barrier's: the baselines on rocket keep train.yaml's rule and the env's budget
+    assert composed("env=rocket", "selection.rule=best").selection.rule == "best"
+    # the tuning is the soft barrier's: the baselines on rocket keep train.yaml's rule, and their
+    # budget follows the env's iterations (20x the soft barrier's 24 batches)
     baseline = composed("env=rocket", "algo=ppo")
-    assert baseline.selection.rule == "imagined" and baseline.env.iterations == 8
+    assert baseline.selection.rule == "imagined" and baseline.algo.iterations == 20 * 24
+    assert composed("env=rocket", "algo=ppo", "env.iterations=3").algo.iterations == 60
 
 
 def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):

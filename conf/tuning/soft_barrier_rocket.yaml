@@ -1,7 +1,5 @@
 # @package _global_
 # the soft barrier's loop on rocket (what differs from sde2d's defaults)
-env:
-  iterations: 24              # 61,440 real steps: J -165.3 / -111.2 / -133.1 after 16 iterations, -108.8 / -108.8 / -109.9 after 24
 algo:
   networks:
     policy_features: body_frame   # position, velocity and gravity also in the body frame (sbrl.control.BodyFrameFeatures)
