@@ -9,14 +9,15 @@ to x ~ -1.1 (README, reference controllers). This script asks whether any contro
 balanced, in two steps:
 
 1. **A nominal trajectory.** Direct multiple shooting on the noise-free system from one start state
-   (default the centre of S0): the 101 states and 100 forces are the variables, one exact control step
-   (10 Euler substeps) is the equality constraint between neighbours, x >= -0.75 + margin and the action
-   bounds are variable bounds, and the objective is the return's sum of ||(x, theta)|| (with the final
-   state's, so that the pole ends upright). SciPy's SLSQP solves it from an initial guess that pushes
-   the cart away from Su and lets the pole fall, then again from that solution with the forces bounded
-   to +-14 (``--action-bound``), so that the tracker below keeps some authority.
-2. **A controller.** Time-varying LQR around the nominal (the linearisation at each nominal step,
-   a backward Riccati recursion), ``u_t = clamp(U_t - K_t (s - S_t))``, run on noisy real episodes from
+   (default the centre of S0), by sbrl's own planner (:func:`sbrl.control.trajectory.plan_trajectory`): the 101 states and 100 forces are the variables, one exact
+   control step (10 Euler substeps) is the equality constraint between neighbours, x >= -0.75 + margin
+   is its clearance constraint, the velocities stay in S's box and the forces within their bounds, and
+   the objective is the return's sum of ||(x, theta)|| (with the final state's, so that the pole ends
+   upright). SciPy's SLSQP solves it from an initial guess that pushes the cart away from Su and lets
+   the pole fall, then again from that solution with the forces bounded to +-14 (``--action-bound``),
+   so that the tracker below keeps some authority.
+2. **A controller.** Time-varying LQR around the nominal (:class:`sbrl.control.trajectory.TrajectoryTracker`:
+   the linearisation at each nominal step, a backward Riccati recursion), ``u_t = clamp(U_t - K_t (s - S_t))``, run on noisy real episodes from
    all of S0 and from the nominal's own start through ``sbrl.evaluation.rollout_policy``; it reports s_e
    with its 95% interval, J and the share of runs balanced (abs(theta) below 0.1 rad over the last 10 steps).
 
@@ -39,136 +40,55 @@ import argparse
 import copy
 import time
 
-import numpy as np
 import torch
-from scipy.optimize import minimize
 from tensordict.nn import TensorDictModule
-from torch import nn
 
-from sbrl.envs import make
+from sbrl.control.trajectory import PlannedTrajectory, TrajectoryTracker, noise_free_step, plan_trajectory
+from sbrl.envs import KnownModelEnv, make
 from sbrl.evaluation import rollout_policy, summarize_rollout
 from sbrl.modules import DeterministicPolicy
 
 
-SU_EDGE = -0.75  # the cartpole's Su is x <= -0.75 (sbrl.envs.Cartpole)
+def solve_nominal(env, start, margin: float, maxiter: int, action_bound: float | None = None, guess=None) -> PlannedTrajectory:
+    """The multiple-shooting problem above through :func:`sbrl.control.trajectory.plan_trajectory` (float64).
 
-
-def control_step(system, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """``system.step(state, action, noise=False)`` without its input checks and action clip.
-
-    The checks branch on the data, so ``ControlSystem.step`` cannot run under ``torch.func.vmap``; the
-    clip's gradient halves where a force sits exactly on its bound, as the solver's often do. The solver
-    keeps the forces within the bounds itself.
+    The cart keeps ``margin`` outside Su (the planner's clearance constraint) and the velocities
+    inside S's box; ``action_bound`` bounds the nominal's forces below the system's (None: the
+    system's bounds), so that a tracker keeps authority; ``guess`` (states, forces) replaces the
+    default initial guess.
     """
-    h = system.dt / system.substeps
-    for _ in range(system.substeps):
-        state = state + h * system.dynamics(state, action)
-    return system.project(state)
-
-
-def solve_nominal(system, start, margin: float, maxiter: int, action_bound: float | None = None, guess=None):
-    """States ``(T + 1, 4)`` and forces ``(T, 1)`` of the multiple-shooting problem above (float64), and SciPy's result.
-
-    ``action_bound`` bounds the nominal's forces below the system's (None: the system's bounds), so that a
-    tracker keeps authority; ``guess`` (states, forces) replaces the default initial guess.
-    """
-    T, d = system.horizon, system.state_dim
-    n_s = (T + 1) * d
+    system, spec = env.system, copy.deepcopy(env.safety_spec).double()
+    step = noise_free_step(KnownModelEnv.from_env(env, batch_size=None))
     start = torch.as_tensor(start, dtype=torch.float64)
-    step_jacobians = torch.func.vmap(torch.func.jacrev(lambda s, u: control_step(system, s, u), argnums=(0, 1)))
-
-    def unpack(z):
-        z = torch.as_tensor(z)
-        return z[:n_s].reshape(T + 1, d), z[n_s:].reshape(T, 1)
-
-    def objective(z):
-        states = unpack(z)[0].clone().requires_grad_(True)
-        cost = torch.sqrt(states[:, 0] ** 2 + states[:, 1] ** 2 + 1e-4).sum()  # r(s_t) for t <= T, smoothed at 0
-        cost.backward()
-        grad = np.zeros_like(z)
-        grad[:n_s] = states.grad.reshape(-1).numpy()
-        return float(cost.detach()), grad
-
-    def defects(z):
-        states, forces = unpack(z)
-        return torch.cat([states[0] - start, (states[1:] - control_step(system, states[:-1], forces)).reshape(-1)]).numpy()
-
-    t, i, j = np.arange(T)[:, None, None], np.arange(d)[None, :, None], np.arange(d)[None, None, :]
-
-    def defects_jacobian(z):
-        states, forces = unpack(z)
-        ds, du = step_jacobians(states[:-1], forces)                     # (T, d, d), (T, d, 1)
-        jac = np.zeros((n_s, z.size))
-        jac[:d, :d] = np.eye(d)
-        jac[d + d * t + i, d * (t + 1) + j] = np.broadcast_to(np.eye(d), (T, d, d))
-        jac[d + d * t + i, d * t + j] = -ds.numpy()
-        jac[d + d * t[:, :, 0] + np.arange(d)[None, :], n_s + t[:, :, 0]] = -du[:, :, 0].numpy()
-        return jac
-
-    with torch.no_grad():  # the default initial guess: push away from Su for 0.8 s, brake for 0.8 s, then no force
-        guess_forces = torch.tensor([[8.0] if k < 8 else [-8.0] if k < 16 else [0.0] for k in range(T)], dtype=torch.float64)
-        guess_states = [start]
-        for k in range(T):
-            guess_states.append(control_step(system, guess_states[-1], guess_forces[k]))
-    low_x = SU_EDGE + margin
-    box = system.safety_spec.state_space
-    bounds = []
-    for _ in range(T + 1):
-        bounds += [(low_x, float(box.high[0])), (None, None), (float(box.low[2]), float(box.high[2])), (float(box.low[3]), float(box.high[3]))]
-    bounds[0] = (None, None)  # the start is pinned by its defect
-    low, high = float(system.action_low[0]), float(system.action_high[0])
+    if guess is None:  # push away from Su for 0.8 s, brake for 0.8 s, then no force
+        forces = torch.tensor([[8.0] if k < 8 else [-8.0] if k < 16 else [0.0] for k in range(system.horizon)], dtype=torch.float64)
+        states = [start]
+        with torch.no_grad():
+            for k in range(system.horizon):
+                states.append(step(states[-1].unsqueeze(0), forces[k : k + 1]).squeeze(0))
+        guess = (torch.stack(states), forces)
+    low, high = system.action_low.double(), system.action_high.double()
     if action_bound is not None:
-        low, high = max(low, -action_bound), min(high, action_bound)
-    bounds += [(low, high)] * T
-    lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
-    hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
-    guess_states, guess_forces = (torch.stack(guess_states), guess_forces) if guess is None else guess
-    z0 = np.clip(torch.cat([guess_states.reshape(-1), guess_forces.reshape(-1)]).numpy(), lo, hi)
-    result = minimize(objective, z0, jac=True, method="SLSQP", bounds=bounds,
-                      constraints=[{"type": "eq", "fun": defects, "jac": defects_jacobian}], options={"maxiter": maxiter, "ftol": 1e-6})
-    states, forces = unpack(result.x)
-    result.max_defect = float(np.abs(defects(result.x)).max())
-    return states, forces, result
+        low, high = low.clamp(min=-action_bound), high.clamp(max=action_bound)
+    box_low, box_high = spec.state_box()
+    inf = torch.tensor([float("inf")] * 2, dtype=torch.float64)
+    return plan_trajectory(step, start, system.horizon, spec.reward, low, high,
+                           state_low=torch.cat([-inf, box_low[2:]]), state_high=torch.cat([inf, box_high[2:]]),
+                           unsafe_margin=spec.unsafe_margin, clearance=margin, guess=guess, maxiter=maxiter)
 
 
-class TrajectoryTracker(nn.Module):
-    """``u_t = clamp(U_t - K_t (s - S_t))`` with the time-varying LQR gains of the linearisations along ``(S, U)``.
-
-    Its step index is the number of calls since :meth:`restart`: one call per step of one batched rollout.
-    """
-
-    def __init__(self, system, states, forces, state_weights, action_weight: float):
-        super().__init__()
-        states, forces = states.double(), forces.double()
-        a, b = torch.func.vmap(torch.func.jacrev(lambda s, u: control_step(system, s, u), argnums=(0, 1)))(states[:-1], forces)
-        q = torch.diag(torch.as_tensor(state_weights, dtype=torch.float64))
-        r = torch.tensor([[action_weight]], dtype=torch.float64)
-        p, gains = 10 * q, []
-        for k in reversed(range(forces.shape[0])):
-            gain = torch.linalg.solve(r + b[k].T @ p @ b[k], b[k].T @ p @ a[k])
-            p = q + a[k].T @ p @ (a[k] - b[k] @ gain)
-            gains.append(gain)
-        self.register_buffer("gains", torch.stack(gains[::-1]).float())
-        self.register_buffer("states", states.float())
-        self.register_buffer("forces", forces.float())
-        self.register_buffer("low", system.action_low.float())
-        self.register_buffer("high", system.action_high.float())
-        self.t = 0
-
-    def restart(self) -> None:
-        self.t = 0
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        k = min(self.t, self.forces.shape[0] - 1)
-        self.t += 1
-        error = observation - self.states[k]
-        return (self.forces[k] - error @ self.gains[k].T).clamp(self.low, self.high)
-
-
-def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: int, seed: int) -> DeterministicPolicy:
+def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: int, seed: int,
+           linear_labels: bool = False) -> DeterministicPolicy:
     """Behaviour cloning and DAgger of ``tracker`` into ``DeterministicPolicy.from_env(env, hidden=hidden)``.
 
-    Prints each round; returns the round's policy with the best min(s_e, balanced share) on its measurement.
+    With ``linear_labels`` only the states where the tracker is in its linear regime (its force
+    before the clip within the bounds) are labelled: further from the nominal its clipped force is
+    no expert's. Measured on the default nominal (2000 runs a round, 2026-12-18): rounds 0-5 with
+    every label 35.5 / 100 / 100 / 100 / 100 / 100% safe and 81.1 / 91.0 / 70.8 / 92.4 / 82.1 / 93.9%
+    balanced; with linear labels 38.4 / 99.55 / 99.60 / 99.95 / 99.05 / 98.6% safe and 56.8 / 62.9 /
+    80.3 / 86.7 / 95.7 / 94.3% balanced. Neither is better on both, so every label is the default.
+    Prints each round; returns the round's policy with the best
+    min(s_e, balanced share) on its measurement.
     """
     system, spec = env.system, env.safety_spec
     torch.manual_seed(seed)  # the policy's initial weights
@@ -179,11 +99,12 @@ def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: 
     @torch.no_grad()
     def labelled_run(share: float) -> tuple[torch.Tensor, torch.Tensor]:
         """States of ``episodes`` noisy runs from S0 (the tracker acts in ``share`` of the steps), with its forces."""
-        tracker.restart()
         state, states, labels = spec.sample_initial(episodes, generator), [], []
-        for _ in range(system.horizon):
-            label = tracker(state)
-            states.append(state), labels.append(label)
+        for t in range(system.horizon):
+            raw = tracker.unclamped(t, state)
+            label = raw.clamp(tracker.low, tracker.high)
+            keep = ((raw >= tracker.low) & (raw <= tracker.high)).all(-1) if linear_labels else torch.ones(episodes, dtype=torch.bool)
+            states.append(state[keep]), labels.append(label[keep])
             own = policy.module(state)
             state = system.step(state, torch.where(torch.rand(episodes, 1, generator=generator) < share, label, own), generator=generator)
         return torch.cat(states), torch.cat(labels)
@@ -228,6 +149,8 @@ def main() -> None:
     parser.add_argument("--distil", type=int, default=0, metavar="ROUNDS", help="DAgger rounds into sbrl's DeterministicPolicy (0: none)")
     parser.add_argument("--distil-episodes", type=int, default=2000, help="real runs per DAgger round and per measurement")
     parser.add_argument("--distil-hidden", type=int, default=64, help="the policy's width (sbrl-train's default: 64)")
+    parser.add_argument("--linear-labels", action="store_true",
+                        help="label only the states where the tracker's force is not clipped (its linear regime)")
     parser.add_argument("--save-policy", default=None, help="write the best round's policy state_dict here "
                         "(a start for sbrl-train algo.networks.policy_init=...)")
     args = parser.parse_args()
@@ -239,18 +162,18 @@ def main() -> None:
     clock = time.perf_counter()
     for bound in (None, args.action_bound):
         guess = None if bound is None else (states, forces)
-        states, forces, result = solve_nominal(system.double(), start_state, args.margin, args.maxiter, bound, guess)
-        nominal_return = -float(torch.sqrt(states[:-1, 0] ** 2 + states[:-1, 1] ** 2).sum())
+        result = solve_nominal(env, start_state, args.margin, args.maxiter, bound, guess)
+        states, forces = result.states, result.actions
         print(f"nominal, forces within {'the bounds' if bound is None else f'+-{bound:g}'}: {result.message} "
-              f"({result.nit} iterations, {time.perf_counter() - clock:.0f} s so far); J {nominal_return:.1f}, "
+              f"({result.iterations} iterations, {time.perf_counter() - clock:.0f} s so far); J {result.total_reward:.1f}, "
               f"largest defect {result.max_defect:.1e}, min x {float(states[:, 0].min()):.3f}, "
               f"theta from {float(states[:, 1].min()):.2f} to {float(states[:, 1].max()):.2f}, "
               f"max abs(theta) over the last 10 steps {float(states[-10:, 1].abs().max()):.3f}", flush=True)
-    system.float()
     if args.save:
         torch.save({"states": states, "forces": forces, "margin": args.margin, "start": start_state}, args.save)
 
-    tracker = TrajectoryTracker(system, states, forces, args.state_weights, args.action_weight)
+    tracker = TrajectoryTracker(noise_free_step(KnownModelEnv.from_env(env, batch_size=None)), states, forces, args.state_weights,
+                                [args.action_weight], system.action_low, system.action_high)
     policy = TensorDictModule(tracker, ["observation"], ["action"])
     clock = time.perf_counter()
     starts = {"S0": None, "the nominal's start": torch.tensor(start_state).expand(args.episodes, 4)}
@@ -265,7 +188,7 @@ def main() -> None:
               f"J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%, "
               f"min x {float(visited[..., 0].min()):.3f}")
     if args.distil:
-        policy = distil(env, tracker, args.distil, args.distil_episodes, args.distil_hidden, args.seed + 2)
+        policy = distil(env, tracker, args.distil, args.distil_episodes, args.distil_hidden, args.seed + 2, args.linear_labels)
         if args.save_policy:
             torch.save(policy.state_dict(), args.save_policy)
 

@@ -1,0 +1,88 @@
+"""The trajectory planner and its tracker (sbrl.control.trajectory): known answers on small systems and the cartpole's step."""
+
+import pytest
+import torch
+
+from sbrl.control.trajectory import TrajectoryTracker, diagonal_weights, noise_free_step, plan_trajectory, step_jacobians
+from sbrl.envs import KnownModelEnv, make
+
+F64 = torch.float64
+
+
+def double_integrator(state, action):
+    """Position and velocity, pushed by the action for 0.1 s."""
+    return torch.stack((state[:, 0] + 0.1 * state[:, 1], state[:, 1] + 0.1 * action[:, 0]), dim=-1)
+
+
+def pull_to_minus_one(state, action):
+    return -(state[:, 0] + 1.0) ** 2 - 0.01 * state[:, 1] ** 2
+
+
+def below_minus_half(state):
+    return -0.5 - state[:, 0]  # positive inside the unsafe set {position <= -0.5}
+
+
+def plan(**kwargs):
+    return plan_trajectory(double_integrator, torch.tensor([1.0, 0.0]), 40, pull_to_minus_one, torch.tensor([-1.0]),
+                           torch.tensor([1.0]), maxiter=300, **kwargs)
+
+
+def test_the_plan_obeys_the_step_and_keeps_its_clearance_where_the_reward_pulls_into_the_unsafe_set():
+    free = plan()
+    kept = plan(unsafe_margin=below_minus_half, clearance=0.1)
+    assert free.feasible and kept.feasible
+    assert float(free.states[:, 0].min()) < -0.6                 # without the constraint the plan enters the unsafe set
+    assert float(kept.states[1:, 0].min()) >= -0.4 - 1e-6        # with it, it stays 0.1 outside
+    assert kept.min_clearance == pytest.approx(0.1, abs=1e-5)     # and goes as far as the constraint allows
+    rolled = [kept.states[0]]
+    for a in kept.actions:
+        rolled.append(double_integrator(rolled[-1].unsqueeze(0), a.unsqueeze(0)).squeeze(0))
+    assert torch.allclose(torch.stack(rolled), kept.states, atol=1e-5)
+
+
+def test_step_jacobians_are_each_rows_jacobian():
+    known = KnownModelEnv.from_env(make("cartpole"), batch_size=None, seed=0)
+    step = noise_free_step(known)
+    states, actions = torch.randn(5, 4, dtype=F64), torch.randn(5, 1, dtype=F64)
+    ds, da = step_jacobians(step, states, actions)
+    for k in range(5):
+        js, ja = torch.autograd.functional.jacobian(lambda s, a: step(s.unsqueeze(0), a.unsqueeze(0)).squeeze(0), (states[k], actions[k]))
+        assert torch.allclose(ds[k], js) and torch.allclose(da[k], ja)
+
+
+def test_the_tracker_brings_a_perturbed_start_back_to_the_plan_where_the_plans_own_actions_do_not():
+    nominal = plan(unsafe_margin=below_minus_half, clearance=0.1)
+    tracker = TrajectoryTracker(double_integrator, nominal.states, nominal.actions, [10.0, 1.0], [0.1], [-1.0], [1.0])
+    tracked = open_loop = nominal.states[0].float() + torch.tensor([0.3, -0.3])
+    for t in range(40):
+        tracked = double_integrator(tracked.unsqueeze(0).double(), tracker.act(t, tracked).unsqueeze(0).double()).squeeze(0).float()
+        open_loop = double_integrator(open_loop.unsqueeze(0), nominal.actions[t : t + 1].float()).squeeze(0)
+    target = nominal.states[-1].float()
+    assert (tracked - target).norm() < 0.05 < 0.5 < (open_loop - target).norm()
+
+
+def test_the_noise_free_step_is_the_systems_and_the_models_own():
+    real = make("rocket", seed=0)
+    known = KnownModelEnv.from_env(real, batch_size=None, seed=0)
+    state = real.safety_spec.sample_initial(4, torch.Generator().manual_seed(0))
+    action = torch.rand(4, 3) * 40 - 20
+    step = noise_free_step(known)
+    stepped = step(state.double(), action.double())
+    assert stepped.dtype == torch.float64
+    assert torch.allclose(stepped.float(), real.system.step(state, action, noise=False), atol=1e-5)  # with the quaternion renormalised
+    assert torch.allclose(stepped[:, 6:10].norm(dim=-1), torch.ones(4, dtype=torch.float64))
+
+
+def test_bad_planner_and_tracker_inputs_are_rejected_with_the_value():
+    with pytest.raises(ValueError, match="clearance=-0.5"):
+        plan(unsafe_margin=below_minus_half, clearance=-0.5)
+    with pytest.raises(ValueError, match="guess has shapes"):
+        plan(guess=(torch.zeros(3, 2), torch.zeros(2, 1)))
+    with pytest.raises(ValueError, match="low <= high"):
+        plan_trajectory(double_integrator, torch.zeros(2), 5, pull_to_minus_one, torch.tensor([1.0]), torch.tensor([-1.0]))
+    with pytest.raises(ValueError, match="action_weights > 0"):
+        TrajectoryTracker(double_integrator, torch.zeros(3, 2), torch.zeros(2, 1), [1.0, 1.0], [0.0], [-1.0], [1.0])
+    with pytest.raises(TypeError, match="must be an SDEModelEnv"):
+        noise_free_step(make("sde2d"))
+    with pytest.raises(ValueError, match="finite sides of positive width"):
+        diagonal_weights(torch.tensor([0.0]), torch.tensor([0.0]))
