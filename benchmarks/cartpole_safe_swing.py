@@ -49,8 +49,9 @@ from sbrl.evaluation import rollout_policy, summarize_rollout
 from sbrl.modules import DeterministicPolicy
 
 
-def solve_nominal(env, start, margin: float, maxiter: int, action_bound: float | None = None, guess=None) -> PlannedTrajectory:
-    """The multiple-shooting problem above through :func:`sbrl.control.trajectory.plan_trajectory` (float64).
+def solve_nominal(env, step, start, margin: float, maxiter: int, action_bound: float | None = None, guess=None) -> PlannedTrajectory:
+    """The multiple-shooting problem above through :func:`sbrl.control.trajectory.plan_trajectory` (float64), on ``step``
+    (the system's :func:`~sbrl.control.trajectory.noise_free_step`).
 
     The cart keeps ``margin`` outside Su (the planner's clearance constraint) and the velocities
     inside S's box; ``action_bound`` bounds the nominal's forces below the system's (None: the
@@ -58,7 +59,6 @@ def solve_nominal(env, start, margin: float, maxiter: int, action_bound: float |
     default initial guess.
     """
     system, spec = env.system, copy.deepcopy(env.safety_spec).double()
-    step = noise_free_step(KnownModelEnv.from_env(env, batch_size=None))
     start = torch.as_tensor(start, dtype=torch.float64)
     if guess is None:  # push away from Su for 0.8 s, brake for 0.8 s, then no force
         forces = torch.tensor([[8.0] if k < 8 else [-8.0] if k < 16 else [0.0] for k in range(system.horizon)], dtype=torch.float64)
@@ -159,10 +159,11 @@ def main() -> None:
     system = env.system
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}; margin {args.margin}, start {args.start}")
     start_state = [*args.start, -0.35, 0.53]
+    step = noise_free_step(KnownModelEnv.from_env(env, batch_size=None))  # the exact control step, float64, without the clip
     clock = time.perf_counter()
     for bound in (None, args.action_bound):
         guess = None if bound is None else (states, forces)
-        result = solve_nominal(env, start_state, args.margin, args.maxiter, bound, guess)
+        result = solve_nominal(env, step, start_state, args.margin, args.maxiter, bound, guess)
         states, forces = result.states, result.actions
         print(f"nominal, forces within {'the bounds' if bound is None else f'+-{bound:g}'}: {result.message} "
               f"({result.iterations} iterations, {time.perf_counter() - clock:.0f} s so far); J {result.total_reward:.1f}, "
@@ -172,7 +173,7 @@ def main() -> None:
     if args.save:
         torch.save({"states": states, "forces": forces, "margin": args.margin, "start": start_state}, args.save)
 
-    tracker = TrajectoryTracker(noise_free_step(KnownModelEnv.from_env(env, batch_size=None)), states, forces, args.state_weights,
+    tracker = TrajectoryTracker(step, states, forces, args.state_weights,
                                 [args.action_weight], system.action_low, system.action_high)
     policy = TensorDictModule(tracker, ["observation"], ["action"])
     clock = time.perf_counter()

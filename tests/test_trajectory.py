@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from sbrl.control.trajectory import TrajectoryTracker, diagonal_weights, noise_free_step, plan_trajectory, step_jacobians
+from sbrl.control.trajectory import TrajectoryTracker, noise_free_step, plan_trajectory, step_jacobians
 from sbrl.envs import KnownModelEnv, make
 
 F64 = torch.float64
@@ -84,5 +84,3 @@ def test_bad_planner_and_tracker_inputs_are_rejected_with_the_value():
         TrajectoryTracker(double_integrator, torch.zeros(3, 2), torch.zeros(2, 1), [1.0, 1.0], [0.0], [-1.0], [1.0])
     with pytest.raises(TypeError, match="must be an SDEModelEnv"):
         noise_free_step(make("sde2d"))
-    with pytest.raises(ValueError, match="finite sides of positive width"):
-        diagonal_weights(torch.tensor([0.0]), torch.tensor([0.0]))

@@ -144,7 +144,7 @@ def plan_trajectory(
         >>> plan.feasible, round(float(plan.states[:, 0].min()), 3)
         (True, -0.4)
     """
-    from scipy.optimize import minimize
+    from scipy.optimize import Bounds, minimize
 
     T = check_positive_int("horizon", horizon)
     maxiter = check_positive_int("maxiter", maxiter)
@@ -229,14 +229,11 @@ def plan_trajectory(
         raise ValueError(
             f"guess has shapes {tuple(guess_states.shape)} and {tuple(guess_actions.shape)}; expected {(T + 1, d)} and {(T, m)}."
         )
-    bounds = [(None, None)] * d + [
-        (None if not np.isfinite(lo) else lo, None if not np.isfinite(hi) else hi)
-        for _ in range(T) for lo, hi in zip(low_s.tolist(), high_s.tolist())
-    ] + [(lo, hi) for _ in range(T) for lo, hi in zip(low_a.tolist(), high_a.tolist())]
-    lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
-    hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
+    # the start is pinned by its defect, not bounded; infinite entries are no bound
+    lo = pack(torch.cat([-inf.unsqueeze(0), low_s.expand(T, d)]), low_a.expand(T, m))
+    hi = pack(torch.cat([inf.unsqueeze(0), high_s.expand(T, d)]), high_a.expand(T, m))
     z0 = np.clip(pack(guess_states, guess_actions), lo, hi)
-    result = minimize(objective, z0, jac=True, method="SLSQP", bounds=bounds, constraints=constraints,
+    result = minimize(objective, z0, jac=True, method="SLSQP", bounds=Bounds(lo, hi), constraints=constraints,
                       options={"maxiter": maxiter, "ftol": 1e-6})
     states, actions = unpack(result.x)
     with torch.no_grad():
@@ -318,16 +315,3 @@ class TrajectoryTracker(nn.Module):
         self.t += 1
         return action
 
-
-def diagonal_weights(low: torch.Tensor, high: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
-    """``scale / half-width^2`` per coordinate of a box: cost weights that make each coordinate's range count alike.
-
-    Example:
-        >>> diagonal_weights(torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])).tolist()
-        [0.25, 4.0]
-    """
-    scale = check_positive_float("scale", scale)
-    half = (torch.as_tensor(high, dtype=torch.float64) - torch.as_tensor(low, dtype=torch.float64)) / 2
-    if not bool(torch.isfinite(half).all()) or not bool((half > 0).all()):
-        raise ValueError(f"the box low={low.tolist()}, high={high.tolist()} needs finite sides of positive width.")
-    return scale / half**2
