@@ -1,5 +1,12 @@
+import os
+
 import pytest
 import torch
+
+# under pytest-xdist (pyproject's addopts run the suite on every core) each worker keeps one torch
+# thread: two workers of two threads each on two cores slow a torch op up to 50x
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    torch.set_num_threads(1)
 
 SYSTEM_NAMES = ("sde2d", "cartpole", "rocket", "quadrotor")
 
