@@ -158,10 +158,10 @@ def test_state_space_term_is_zero_inside_s_and_pulls_runs_back_into_it():
     loss = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1, state_space_weight=2.0)
     inside = torch.zeros(8, 2)
     outside = torch.tensor([[4.5, 0.0]]).expand(8, 2).clone().requires_grad_(True)
-    assert float(loss(TensorDict({"observation": inside}, [8]))["loss_state_space"]) == 0.0
+    assert float(loss(TensorDict({"observation": inside}, [8]))["loss_state_space"].detach()) == 0.0
     out = loss(TensorDict({"observation": outside}, [8]))
     # the start states (1.5 / 3 = half a half-width beyond S) and the next states both count: 2 (0.5 + (~0.5)) / 2
-    assert 0.9 < float(out["loss_state_space"]) < 1.1
+    assert 0.9 < float(out["loss_state_space"].detach()) < 1.1
     (grad,) = torch.autograd.grad(out["loss_state_space"], outside)
     assert bool((grad[:, 0] > 0).all())   # descending the term moves s1 back towards 3
     off = SoftBarrierPolicyLoss(policy, barrier, model, horizon=1)

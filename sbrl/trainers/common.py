@@ -117,7 +117,7 @@ def guarded_step(
     Example:
         >>> w = torch.nn.Parameter(torch.tensor([2.0]))
         >>> opt = torch.optim.SGD([w], lr=0.1)
-        >>> guarded_step(opt, (w ** 2).sum(), DivergenceGuard("toy loss", "lower lr"), step=0), round(float(w), 2)
+        >>> guarded_step(opt, (w ** 2).sum(), DivergenceGuard("toy loss", "lower lr"), step=0), round(float(w.detach()), 2)
         (4.0, 1.6)
     """
     value = float(loss.detach())
