@@ -3,6 +3,9 @@
     python benchmarks/cartpole_safe_swing.py                    # margin 0.4 from Su, 10,000 real runs from S0
     python benchmarks/cartpole_safe_swing.py --margin 0.15 --start -0.167 -0.6 --save nominal.pt
     python benchmarks/cartpole_safe_swing.py --episodes 2000 --distil 4    # and an observation-only MLP distilled from it
+    python benchmarks/cartpole_safe_swing.py --load nominal.pt --distil 6  # the saved nominal, without solving again
+    python benchmarks/cartpole_safe_swing.py --load nominal.pt --state-weights 10 30 1 1 --label-noise 0 1 2 4 \
+        --save-policy swing.pt --certify 2000                             # distilled with injected noise, then its bounds
 
 No LQR at the upright pole keeps the cart safe: catching the pole leaning at theta ~ -0.55 drives the cart
 to x ~ -1.1 (README, reference controllers). This script asks whether any controller can be both safe and
@@ -31,7 +34,13 @@ one of the observation-only policies sbrl trains.
    and DAgger: each round fits it (mean squared error, Adam) to every state gathered so far labelled with
    the tracker's force at that step, measures it alone on noisy real runs from S0, then adds the states of
    runs where it acts (after round k the tracker acts in a share 0.5^(k + 1) of their steps). It asks whether the
-   policy class, or the optimiser, keeps the soft barrier from this task.
+   policy class, or the optimiser, keeps the soft barrier from this task. ``--label-noise SIGMA ...``
+   distils instead by one behaviour-cloning fit on the tracker's own runs with its forces perturbed
+   (DART, :func:`distil_with_noise`): its labels keep the step index the tracker used, and it was
+   safe on every seed tried where the DAgger rounds alternate (README, reference controllers).
+4. **Its certificate** (``--certify STEPS``): the distilled policy's safe probability on
+   ``--truth-runs`` real runs, then the evaluator's bounds of it (:func:`sbrl.evaluation.practical_lower_bound`
+   with the known model and a fresh barrier): a known answer for the bounds on a 4-D system.
 """
 
 from __future__ import annotations
@@ -45,8 +54,8 @@ from tensordict.nn import TensorDictModule
 
 from sbrl.control.trajectory import PlannedTrajectory, TrajectoryTracker, noise_free_step, plan_trajectory
 from sbrl.envs import KnownModelEnv, make
-from sbrl.evaluation import rollout_policy, summarize_rollout
-from sbrl.modules import DeterministicPolicy
+from sbrl.evaluation import practical_lower_bound, rollout_policy, summarize_rollout
+from sbrl.modules import DeterministicPolicy, SoftBarrier
 
 
 def solve_nominal(env, step, start, margin: float, maxiter: int, action_bound: float | None = None, guess=None) -> PlannedTrajectory:
@@ -133,6 +142,79 @@ def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: 
     return best
 
 
+def distil_with_noise(env, tracker: TrajectoryTracker, sigmas: list[float], episodes: int, hidden: int, seed: int,
+                      steps: int = 12_000) -> DeterministicPolicy:
+    """Behaviour cloning of ``tracker`` on runs with injected noise (DART): one fit, no DAgger rounds.
+
+    For each ``sigma`` the tracker drives ``episodes`` noisy real runs from S0 with its forces
+    perturbed by N(0, sigma^2) (then clipped); every visited state is labelled with its
+    unperturbed force at that step. The perturbations spread the states around the tracker's own
+    tube while the step index of each label stays the one the tracker used there, so the labels are
+    consistent; DAgger's states come from the policy's own runs, where the time-varying tracker's
+    label at step t can disagree with the label of a neighbouring state at another step. The policy
+    is fitted by mean squared error (Adam, rate 1e-3 annealed over ``steps`` steps of 4096 states)
+    and measured alone on ``episodes`` noisy real runs from S0.
+    """
+    system, spec = env.system, env.safety_spec
+    torch.manual_seed(seed)  # the policy's initial weights
+    policy = DeterministicPolicy.from_env(env, hidden=hidden)
+    generator = torch.Generator().manual_seed(seed)
+    states, labels = [], []
+    with torch.no_grad():
+        for sigma in sigmas:
+            state = spec.sample_initial(episodes, generator)
+            for t in range(system.horizon):
+                label = tracker.act(t, state)
+                states.append(state), labels.append(label)
+                noisy = (label + sigma * torch.randn(label.shape, generator=generator)).clamp(tracker.low, tracker.high)
+                state = system.step(state, noisy, generator=generator)
+    states, labels = torch.cat(states), torch.cat(labels)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
+    clock = time.perf_counter()
+    for _ in range(steps):
+        batch = torch.randint(0, states.shape[0], (4096,), generator=generator)
+        loss = ((policy.module(states[batch]) - labels[batch]) ** 2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+    td = rollout_policy(env, policy, episodes, seed=seed + 100)
+    result = summarize_rollout(td)
+    balance = system.task_metrics(torch.cat([td["observation"][:, :1], td["next", "observation"]], dim=1))["cartpole_balance"]
+    print(f"distilled with label noise {sigmas} ({states.shape[0]:,} labelled states, fit MSE {float(loss.detach()):.2f}, "
+          f"{time.perf_counter() - clock:.0f} s): alone on {episodes} noisy real runs from S0: s_e {100 * result.safe_rate:.2f}% "
+          f"[{100 * result.ci_low:.2f}, {100 * result.ci_high:.2f}], J {result.return_mean:.1f}, "
+          f"balanced {100 * balance['balanced_share']:.1f}%", flush=True)
+    return policy
+
+
+def certify(env, policy, steps: int, runs: int, seed: int) -> None:
+    """The evaluator's bounds of ``policy`` against its safe probability on ``runs`` real runs (a known answer, up to sampling).
+
+    :func:`sbrl.evaluation.practical_lower_bound` with the known model (Delta = 0), a fresh
+    ``SoftBarrier.from_spec`` pinned to 1 on Su, a fixed lie weight of 10 and the log S0 term,
+    ``steps`` retraining steps (annealed). A bound above the measured probability is printed as FALSE.
+    """
+    clock, safe = time.perf_counter(), 0
+    for k, start in enumerate(range(0, runs, 5000)):
+        td = rollout_policy(env, policy, min(5000, runs - start), seed=seed + 200 + k)
+        safe += int((td.get(("next", "cost")).squeeze(-1).amax(-1) == 0).sum())
+    truth = safe / runs
+    print(f"the distilled policy on {runs} noisy real runs from S0: safe in {safe} ({100 * truth:.3f}%)", flush=True)
+    torch.manual_seed(seed)
+    bound = practical_lower_bound(
+        env, KnownModelEnv.from_env(env, batch_size=None, seed=seed), policy, SoftBarrier.from_spec(env.safety_spec),
+        steps=steps, safe_rate=truth, pin_unsafe=True,
+        loss_kwargs={"lie_weight": 10.0, "adaptive_lie_weight": False, "initial_loss": "log"},
+    )
+    shown = {name: "null" if getattr(bound, name) is None else f"{getattr(bound, name):.5f} ({'valid' if bound.valid[name] else 'FALSE: above it'})"
+             for name in ("practical", "ville", "c_martingale")}
+    print(f"a fresh barrier, {steps} steps ({time.perf_counter() - clock:.0f} s): practical {shown['practical']}, Ville {shown['ville']}, "
+          f"c-martingale {shown['c_martingale']}; eta {bound.eta:.2e}, max B imagined {bound.max_imagined:.2e}, "
+          f"c {bound.c:.2e} per step, unseen {bound.unseen:.4f}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--margin", type=float, default=0.4, help="the nominal keeps x >= -0.75 + margin")
@@ -146,11 +228,19 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write the nominal (states, forces) to this .pt file")
+    parser.add_argument("--load", default=None, help="read the nominal from a file of --save instead of solving for it")
     parser.add_argument("--distil", type=int, default=0, metavar="ROUNDS", help="DAgger rounds into sbrl's DeterministicPolicy (0: none)")
     parser.add_argument("--distil-episodes", type=int, default=2000, help="real runs per DAgger round and per measurement")
     parser.add_argument("--distil-hidden", type=int, default=64, help="the policy's width (sbrl-train's default: 64)")
     parser.add_argument("--linear-labels", action="store_true",
                         help="label only the states where the tracker's force is not clipped (its linear regime)")
+    parser.add_argument("--label-noise", type=float, nargs="+", default=None, metavar="SIGMA",
+                        help="distil by behaviour cloning on the tracker's runs with its forces perturbed by N(0, SIGMA^2), "
+                             "one set of --distil-episodes runs per SIGMA (DART; instead of --distil's DAgger rounds)")
+    parser.add_argument("--certify", type=int, default=0, metavar="STEPS",
+                        help="the distilled policy's bounds: a fresh barrier retrained STEPS steps by practical_lower_bound "
+                             "with the known model (0: none)")
+    parser.add_argument("--truth-runs", type=int, default=20_000, help="real runs that measure the distilled policy's safe probability")
     parser.add_argument("--save-policy", default=None, help="write the best round's policy state_dict here "
                         "(a start for sbrl-train algo.networks.policy_init=...)")
     args = parser.parse_args()
@@ -161,7 +251,11 @@ def main() -> None:
     start_state = [*args.start, -0.35, 0.53]
     step = noise_free_step(KnownModelEnv.from_env(env, batch_size=None))  # the exact control step, float64, without the clip
     clock = time.perf_counter()
-    for bound in (None, args.action_bound):
+    if args.load:
+        saved = torch.load(args.load, weights_only=True)
+        states, forces, start_state = saved["states"], saved["forces"], [float(v) for v in saved["start"]]
+        print(f"nominal from {args.load} (margin {saved['margin']}, start {saved['start']}): min x {float(states[:, 0].min()):.3f}")
+    for bound in () if args.load else (None, args.action_bound):
         guess = None if bound is None else (states, forces)
         result = solve_nominal(env, step, start_state, args.margin, args.maxiter, bound, guess)
         states, forces = result.states, result.actions
@@ -188,10 +282,15 @@ def main() -> None:
               f"s_e {100 * result.safe_rate:.2f}% [{100 * result.ci_low:.2f}, {100 * result.ci_high:.2f}], "
               f"J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%, "
               f"min x {float(visited[..., 0].min()):.3f}")
-    if args.distil:
-        policy = distil(env, tracker, args.distil, args.distil_episodes, args.distil_hidden, args.seed + 2, args.linear_labels)
+    if args.label_noise or args.distil:
+        if args.label_noise:
+            policy = distil_with_noise(env, tracker, args.label_noise, args.distil_episodes, args.distil_hidden, args.seed + 2)
+        else:
+            policy = distil(env, tracker, args.distil, args.distil_episodes, args.distil_hidden, args.seed + 2, args.linear_labels)
         if args.save_policy:
             torch.save(policy.state_dict(), args.save_policy)
+        if args.certify:
+            certify(env, policy, args.certify, args.truth_runs, args.seed)
 
 
 if __name__ == "__main__":
