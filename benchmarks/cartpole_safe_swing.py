@@ -86,6 +86,13 @@ def solve_nominal(env, step, start, margin: float, maxiter: int, action_bound: f
                            unsafe_margin=spec.unsafe_margin, clearance=margin, guess=guess, maxiter=maxiter)
 
 
+def measured(env, policy, episodes: int, seed: int, start=None):
+    """``(summary, balance, visited)`` of ``episodes`` noisy real runs: s_e and J, the cartpole balance metrics, the ``(episodes, T + 1, d)`` states."""
+    td = rollout_policy(env, policy, episodes, seed=seed, start=start)
+    visited = torch.cat([td["observation"][:, :1], td["next", "observation"]], dim=1)
+    return summarize_rollout(td), env.system.task_metrics(visited)["cartpole_balance"], visited
+
+
 def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: int, seed: int,
            linear_labels: bool = False) -> DeterministicPolicy:
     """Behaviour cloning and DAgger of ``tracker`` into ``DeterministicPolicy.from_env(env, hidden=hidden)``.
@@ -128,9 +135,7 @@ def distil(env, tracker: TrajectoryTracker, rounds: int, episodes: int, hidden: 
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-        td = rollout_policy(env, policy, episodes, seed=seed + 100 + round_)
-        result = summarize_rollout(td)
-        balance = system.task_metrics(torch.cat([td["observation"][:, :1], td["next", "observation"]], dim=1))["cartpole_balance"]
+        result, balance, _ = measured(env, policy, episodes, seed + 100 + round_)
         print(f"distilled, round {round_} ({states.shape[0]:,} labelled states, fit MSE {float(loss.detach()):.2f}, {time.perf_counter() - clock:.0f} s): "
               f"alone on {episodes} noisy real runs from S0: s_e {100 * result.safe_rate:.2f}% [{100 * result.ci_low:.2f}, "
               f"{100 * result.ci_high:.2f}], J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%", flush=True)
@@ -179,9 +184,7 @@ def distil_with_noise(env, tracker: TrajectoryTracker, sigmas: list[float], epis
         loss.backward()
         optimizer.step()
         schedule.step()
-    td = rollout_policy(env, policy, episodes, seed=seed + 100)
-    result = summarize_rollout(td)
-    balance = system.task_metrics(torch.cat([td["observation"][:, :1], td["next", "observation"]], dim=1))["cartpole_balance"]
+    result, balance, _ = measured(env, policy, episodes, seed + 100)
     print(f"distilled with label noise {sigmas} ({states.shape[0]:,} labelled states, fit MSE {float(loss.detach()):.2f}, "
           f"{time.perf_counter() - clock:.0f} s): alone on {episodes} noisy real runs from S0: s_e {100 * result.safe_rate:.2f}% "
           f"[{100 * result.ci_low:.2f}, {100 * result.ci_high:.2f}], J {result.return_mean:.1f}, "
@@ -241,7 +244,7 @@ def main() -> None:
                         help="the distilled policy's bounds: a fresh barrier retrained STEPS steps by practical_lower_bound "
                              "with the known model (0: none)")
     parser.add_argument("--truth-runs", type=int, default=20_000, help="real runs that measure the distilled policy's safe probability")
-    parser.add_argument("--save-policy", default=None, help="write the best round's policy state_dict here "
+    parser.add_argument("--save-policy", default=None, help="write the distilled policy's state_dict here (DAgger: the best round's) "
                         "(a start for sbrl-train algo.networks.policy_init=...)")
     args = parser.parse_args()
 
@@ -274,10 +277,7 @@ def main() -> None:
     starts = {"S0": None, "the nominal's start": torch.tensor(start_state).expand(args.episodes, 4)}
     for label, start in starts.items():
         tracker.restart()
-        td = rollout_policy(env, policy, args.episodes, seed=args.seed + 1, start=start)
-        result = summarize_rollout(td)
-        visited = torch.cat([td["observation"][:, :1], td["next", "observation"]], dim=1)
-        balance = system.task_metrics(visited)["cartpole_balance"]
+        result, balance, visited = measured(env, policy, args.episodes, args.seed + 1, start=start)
         print(f"tracked on {args.episodes} noisy real runs from {label} ({time.perf_counter() - clock:.1f} s): "
               f"s_e {100 * result.safe_rate:.2f}% [{100 * result.ci_low:.2f}, {100 * result.ci_high:.2f}], "
               f"J {result.return_mean:.1f}, balanced {100 * balance['balanced_share']:.1f}%, "
