@@ -43,6 +43,7 @@ from sbrl._validation import check_bool
 from sbrl.envs import ControlSystem, SafeControlEnv, make
 from sbrl.modules.expectation import GaussianExpectation
 from sbrl.objectives import BarrierLoss, SDEModelLoss, SoftBarrierPolicyLoss
+from sbrl.trainers.guide_phase import GuideConfig
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes
 
 
@@ -226,6 +227,9 @@ class SoftBarrierAlgoConfig:
     loop: PhaseSizes = field(default_factory=PhaseSizes)
     networks: SoftBarrierNetworks = field(default_factory=SoftBarrierNetworks)
     bound: BoundConfig = field(default_factory=BoundConfig)
+    # the guided phase (sbrl.trainers.guide_phase): a plan through the model, tracked and distilled
+    # into the policy in imagination at the listed iterations; none by default
+    guide: GuideConfig = field(default_factory=GuideConfig)
 
 
 def register_configs() -> None:

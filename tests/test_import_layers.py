@@ -14,7 +14,7 @@ LAYERS = [
     ("sbrl.envs",),
     ("sbrl.control",),
     ("sbrl.objectives",),
-    ("sbrl.trainers.common", "sbrl.trainers.model_phase", "sbrl.trainers.barrier_phase", "sbrl.trainers.policy_phase",
+    ("sbrl.trainers.common", "sbrl.trainers.model_phase", "sbrl.trainers.barrier_phase", "sbrl.trainers.policy_phase", "sbrl.trainers.guide_phase",
      "sbrl.trainers.soft_barrier_stepper", "sbrl.trainers.cmdp_stepper", "sbrl.trainers.replay", "sbrl.trainers.selection",
      "sbrl.trainers.checkpointing", "sbrl.trainers.trainer_state", "sbrl.trainers.accounting", "sbrl.trainers.__init__"),
     ("sbrl.evaluation", "sbrl.certificates", "sbrl.plotting", "sbrl.configs"),

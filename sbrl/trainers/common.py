@@ -26,7 +26,8 @@ class SeedStream(enum.IntEnum):
     the learning phases), ``MODEL_NOISE`` (the model env's generator: S0 samples, noise),
     ``BARRIER_SAMPLES`` (the barrier loss's S0 / Su samples), ``COLLECTION_ENV`` (the real env's
     seed for the batch), ``COLLECTION_TORCH`` (torch's global RNG while collecting: exploration
-    noise), ``MINIBATCH_ORDER`` (a baseline's minibatch permutation).
+    noise), ``MINIBATCH_ORDER`` (a baseline's minibatch permutation), ``GUIDE`` (the guided phase's
+    perturbations and batches).
 
     Per run (``derived_seed(seed, stream)``): ``EVALUATION`` (training-time evaluations),
     ``MODEL_ENV`` (the model env's initial generator), ``NETWORKS`` (initial weights),
@@ -52,6 +53,7 @@ class SeedStream(enum.IntEnum):
     MODEL_MISMATCH = 13
     HELDOUT_RUNS = 14
     IMAGINED_EVALUATION = 15
+    GUIDE = 16
     FINAL_EVALUATION = 10**6
 
 

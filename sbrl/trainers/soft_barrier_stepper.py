@@ -19,6 +19,7 @@ from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
+from sbrl.trainers.guide_phase import GuideConfig, guide_policy
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
 
@@ -152,11 +153,14 @@ class SoftBarrierStepper(OptimizationStepper):
        are dropped, as ``sizes`` says);
     2. trains the barrier for ``barrier_steps`` steps on imagined, replayed and S-sampled states
        (:func:`~sbrl.trainers.barrier_phase.fit_barrier`; model and policy frozen by the loss);
+    2. with a ``guide`` whose ``iterations`` hold this one, first replaces the policy by the
+       guided phase (:func:`~sbrl.trainers.guide_phase.guide_policy`: a plan through the model,
+       tracked and distilled in imagination), and skips step 3 unless ``guide.policy_phase``;
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
        (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen), and with
        ``sizes.policy_bootstrap`` the value after each of them (``value_loss``),
 
-    and returns the phases' last diagnostics, which the trainer logs. The random streams of
+    and returns the phases' last diagnostics, which the trainer logs (the guided phase's as ``guide/*``). The random streams of
     iteration ``k`` are re-seeded from ``(seed, k)`` first, so a run resumed from a checkpoint draws
     what the uninterrupted run drew. Its ``state_dict`` carries the three losses (networks and
     buffers such as the lie weight and J_scale), the three optimisers and the iteration count.
@@ -173,6 +177,7 @@ class SoftBarrierStepper(OptimizationStepper):
         explode_factor (float): divergence threshold of every phase (see ``DivergenceGuard``).
         clock (PhaseClock, optional): sums each phase's wall time (``model``, ``barrier``, ``policy``); default a clock of its own.
         value_loss (ImaginedValueLoss, optional): the value's loss, exactly when ``sizes.policy_bootstrap``.
+        guide (GuideConfig, optional): the guided phase's iterations and settings (default: none).
 
     Example:
         >>> from torchrl.data import LazyTensorStorage
@@ -202,6 +207,7 @@ class SoftBarrierStepper(OptimizationStepper):
         explode_factor: float = 1e3,
         clock=None,
         value_loss: ImaginedValueLoss | None = None,
+        guide: GuideConfig | None = None,
     ):
         for name, value, cls in (
             ("model_loss", model_loss, (SDEModelLoss, type(None))),
@@ -233,6 +239,10 @@ class SoftBarrierStepper(OptimizationStepper):
         self.value_optimizer = None if value_loss is None else torch.optim.Adam(value_loss.value_network.parameters(), lr=s.value_lr)
         self.iteration = 0
         self.clock = PhaseClock() if clock is None else clock
+        if guide is not None and not isinstance(guide, GuideConfig):
+            raise TypeError(f"guide must be a GuideConfig or None, got {type(guide).__name__}.")
+        self.guide = guide
+        self.last_plan = None
 
     def _reseed(self) -> None:
         k = self.iteration
@@ -309,6 +319,13 @@ class SoftBarrierStepper(OptimizationStepper):
                 metrics["model/disagreement"] = self.disagreement()
 
         policy = self.policy_loss.policy
+        guided = self.guide is not None and self.iteration in self.guide.iterations
+        if guided:
+            generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, SeedStream.GUIDE))
+            result = self.clock.timed("guide", guide_policy, self.model_env, policy, self.guide, self.last_plan, generator,
+                                      self.explode_factor)
+            self.last_plan = (result.plan.states, result.plan.actions)
+            metrics.update({f"guide/{k}": v for k, v in result.metrics.items()})
         replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None
         sampler = visited_state_sampler(
             self.model_env, policy, s.barrier_batch_size, s.state_space_share, s.imagined_episodes,
@@ -327,11 +344,12 @@ class SoftBarrierStepper(OptimizationStepper):
                 self.model_env, policy, s.policy_batch_size, s.policy_initial_share, s.imagined_episodes,
                 replay_states=replayed, replay_share=s.policy_replay_share, uniform_from="initial",
             )
-        policy_out = self.clock.timed(
-            "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip,
-            self.explode_factor, starts, self.value_loss, self.value_optimizer,
-        )
-        metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
+        if not guided or self.guide.policy_phase:
+            policy_out = self.clock.timed(
+                "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip,
+                self.explode_factor, starts, self.value_loss, self.value_optimizer,
+            )
+            metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
         self.iteration += 1
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
 
@@ -342,6 +360,8 @@ class SoftBarrierStepper(OptimizationStepper):
 
     def state_dict(self) -> dict:
         state = {name: getattr(self, name).state_dict() for name in self._STATEFUL if getattr(self, name) is not None}
+        if self.last_plan is not None:
+            state["guide_plan"] = {"states": self.last_plan[0], "actions": self.last_plan[1]}
         return dict(state, iteration=self.iteration, sizes=asdict(self.sizes))
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -351,6 +371,8 @@ class SoftBarrierStepper(OptimizationStepper):
                 "resume with the configuration it was written with, or start in a new directory."
             )
         self.iteration = int(state_dict["iteration"])
+        plan = state_dict.get("guide_plan")
+        self.last_plan = None if plan is None else (plan["states"], plan["actions"])
         for name in self._STATEFUL:
             if getattr(self, name) is not None:
                 getattr(self, name).load_state_dict(state_dict[name])

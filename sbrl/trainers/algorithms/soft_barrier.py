@@ -25,6 +25,7 @@ from sbrl.trainers.barrier_phase import LR_SCHEDULES, imagined_states
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.checkpointing import load_checkpoint
 from sbrl.trainers.common import SeedStream, derived_seed
+from sbrl.trainers.guide_phase import GuideConfig
 from sbrl.trainers.replay import AccumulatingReplay
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
 from sbrl.trainers.trainer_state import last_logged, log_history
@@ -33,6 +34,12 @@ from sbrl.trainers.trainer_state import last_logged, log_history
 def loss_kwargs(node: DictConfig) -> dict:
     """A loss config node's keyword arguments (its ``_target_`` and ``_partial_`` left out)."""
     return {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if not k.startswith("_")}
+
+
+def guide_config(algo: DictConfig) -> GuideConfig | None:
+    """``algo.guide`` as a :class:`~sbrl.trainers.guide_phase.GuideConfig` (checked), ``None`` where it lists no iteration."""
+    guide = GuideConfig(**OmegaConf.to_container(algo.guide, resolve=True))
+    return guide if guide.iterations else None
 
 
 def load_policy_init(policy: DeterministicPolicy, path: str) -> None:
@@ -134,6 +141,7 @@ class SoftBarrierAlgorithm:
     def check(cfg: DictConfig) -> None:
         algo = cfg.algo
         sizes = PhaseSizes(**algo.loop)
+        guide_config(algo)
         if sizes.policy_bootstrap and not algo.policy.gamma < 1:
             raise ValueError(
                 f"algo.policy.gamma={algo.policy.gamma!r} is invalid with algo.loop.policy_bootstrap=true: expected gamma < 1 "
@@ -218,7 +226,8 @@ class SoftBarrierAlgorithm:
         total_frames = frames_per_batch * cfg.env.iterations
         replay = AccumulatingReplay(total_frames, device=device)
         clock = PhaseClock()
-        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss)
+        stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss,
+                                     guide=guide_config(algo))
         collector = make_collector(
             cfg, real, exploration_policy(policy, real.action_spec, algo.exploration_std),
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,

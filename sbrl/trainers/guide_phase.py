@@ -1,0 +1,283 @@
+"""The guided phase: a trajectory planned through the model, tracked, and distilled into the policy in imagination."""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from sbrl._validation import check_positive_float, check_positive_int
+from sbrl.control.trajectory import PlannedTrajectory, TrajectoryTracker, noise_free_step, plan_trajectory
+from sbrl.envs.sde_model_env import SDEModelEnv
+from sbrl.trainers.common import DivergenceGuard, guarded_step
+
+GUESSES = ("zero", "push", "policy", "previous")
+
+
+@dataclass
+class GuideConfig:
+    """When and how the soft barrier's loop guides its policy by a planned trajectory (``algo.guide``).
+
+    The guided phase (:func:`guide_policy`) plans the best noise-free trajectory of the model from
+    the centre of S0 that keeps ``clearance`` outside Su, tracks it by time-varying LQR and
+    distils the tracker into the policy on imagined runs with injected noise (DART). It finds what
+    backpropagation from a random policy does not: on cartpole the swing that lets the pole fall
+    away from Su before catching it (the README's results). It spends no real step: the plan, the
+    tracker and the distillation all run on the model.
+
+    Args:
+        iterations: the outer iterations (0 is the first, after the first model fit) that run the
+            guided phase before the barrier phase; empty (the default): never.
+        clearance: how far outside Su the plan stays, in the units of ``SafetySpec.unsafe_margin``.
+        action_share: a second solve, from the first, bounds the plan's actions to this share of
+            their range around its middle (1: no second solve), so that the tracker keeps authority.
+        maxiter: SLSQP iterations of each solve.
+        guess: the solver's start: ``"zero"`` (zero actions clipped to the bounds and their
+            rollout); ``"push"`` (a push away from Su: every action at ``+push_share`` of its
+            half-range above the middle for ``push_steps`` steps, then at ``-push_share`` for as many, then the
+            middle, or the same with the signs swapped, whichever rollout through the model keeps
+            further from Su); ``"policy"`` (the current policy's noise-free rollout through the model);
+            ``"previous"`` (the last guided phase's plan, solved again at ``action_share`` only;
+            ``"push"`` the first time). SLSQP finds a local
+            optimum near its start: on cartpole ``"zero"`` stopped at J -138.6 where ``"push"``
+            reached -54.0 (700 iterations each, the exact dynamics; README).
+        push_share, push_steps: the push of ``guess="push"``.
+        bounded_states: the state coordinates the plan keeps inside S's box (``None``: all). The
+            bounds shape the solver's path too: on cartpole, with x and theta bounded as well as the
+            velocities, the first solve stopped at J -124.0 where the velocities alone gave -56.2
+            (the exact dynamics, 700 iterations).
+        state_weights: the tracker's Q diagonal (``None``: 1 / half-width^2 of S's box).
+        action_weights: the tracker's R diagonal (``None``: 1 / half-range^2 of the actions).
+        label_noise: the perturbations' standard deviations, as shares of the action half-range,
+            one set of ``episodes`` imagined runs each.
+        episodes: imagined runs per perturbation.
+        fit_steps, fit_batch_size, fit_lr: the behaviour-cloning fit (Adam, the rate annealed to 0).
+        policy_phase: a guided iteration also runs the loop's policy phase after it.
+    """
+
+    iterations: list = field(default_factory=list)
+    clearance: float = 0.0
+    action_share: float = 1.0
+    maxiter: int = 700
+    guess: str = "push"
+    push_share: float = 0.4
+    push_steps: int = 8
+    bounded_states: Optional[list] = None
+    state_weights: Optional[list] = None
+    action_weights: Optional[list] = None
+    label_noise: list = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])
+    episodes: int = 2000
+    fit_steps: int = 12_000
+    fit_batch_size: int = 4096
+    fit_lr: float = 1e-3
+    policy_phase: bool = False
+
+    def __post_init__(self):
+        if not all(isinstance(k, int) and k >= 0 for k in self.iterations):
+            raise ValueError(f"algo.guide.iterations={list(self.iterations)!r} is invalid: expected outer iteration indices >= 0 (0: the first).")
+        if not (isinstance(self.clearance, (int, float)) and self.clearance >= 0):
+            raise ValueError(f"algo.guide.clearance={self.clearance!r} is invalid: expected a number >= 0.")
+        if not (isinstance(self.action_share, (int, float)) and 0 < self.action_share <= 1):
+            raise ValueError(f"algo.guide.action_share={self.action_share!r} is invalid: expected a number in (0, 1] (1: one solve).")
+        if self.guess not in GUESSES:
+            raise ValueError(f"algo.guide.guess={self.guess!r} is unknown; choose one of {', '.join(GUESSES)}.")
+        if not self.label_noise or not all(isinstance(s, (int, float)) and s >= 0 for s in self.label_noise):
+            raise ValueError(f"algo.guide.label_noise={list(self.label_noise)!r} is invalid: expected a non-empty list of shares >= 0.")
+        if not (isinstance(self.push_share, (int, float)) and 0 <= self.push_share <= 1):
+            raise ValueError(f"algo.guide.push_share={self.push_share!r} is invalid: expected a share of the action half-range in [0, 1].")
+        if self.bounded_states is not None and not all(isinstance(i, int) and i >= 0 for i in self.bounded_states):
+            raise ValueError(f"algo.guide.bounded_states={list(self.bounded_states)!r} is invalid: expected state indices >= 0, or null (all).")
+        for name in ("maxiter", "push_steps", "episodes", "fit_steps", "fit_batch_size"):
+            check_positive_int(f"algo.guide.{name}", getattr(self, name))
+        check_positive_float("algo.guide.fit_lr", self.fit_lr)
+
+
+class _PerturbedTracker(nn.Module):
+    """The tracker at the step it is called, its action perturbed by N(0, sigma^2) per coordinate; it records (state, label)."""
+
+    def __init__(self, tracker: TrajectoryTracker, sigma: torch.Tensor, generator: torch.Generator):
+        super().__init__()
+        self.tracker, self.sigma, self.generator = tracker, sigma, generator
+        self.states, self.labels = [], []
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        label = self.tracker(observation)
+        self.states.append(observation)
+        self.labels.append(label)
+        noise = torch.randn(label.shape, generator=self.generator, device=label.device, dtype=label.dtype)
+        return label + self.sigma * noise
+
+
+@dataclass
+class GuideResult:
+    """What a guided phase did: its plan, its tracker and the distillation's numbers (``metrics``, logged as ``guide/*``)."""
+
+    plan: PlannedTrajectory
+    tracker: TrajectoryTracker
+    metrics: dict
+
+
+def _rollout(step, start: torch.Tensor, horizon: int, act, low: torch.Tensor, high: torch.Tensor):
+    """The noise-free rollout ``(states (T + 1, d), actions (T, m))`` of ``act(t, state)`` clipped to the bounds."""
+    states, actions = [start], []
+    with torch.no_grad():
+        for t in range(horizon):
+            actions.append(torch.maximum(torch.minimum(act(t, states[-1]), high), low))
+            states.append(step(states[-1].unsqueeze(0), actions[-1].unsqueeze(0)).squeeze(0))
+    return torch.stack(states), torch.stack(actions)
+
+
+def _guess(model_env: SDEModelEnv, step, start: torch.Tensor, policy, config: GuideConfig, previous, margin):
+    if config.guess == "previous" and previous is not None:
+        return previous
+    low, high = model_env.action_low.double().cpu(), model_env.action_high.double().cpu()
+    mid, half, T = (low + high) / 2, (high - low) / 2, model_env.horizon
+    if config.guess == "policy":
+        def act(t, state):
+            return policy.module(state.to(model_env.device, torch.float32).unsqueeze(0)).squeeze(0).double().cpu()
+
+        return _rollout(step, start, T, act, low, high)
+    if config.guess == "zero":
+        return _rollout(step, start, T, lambda t, state: torch.zeros_like(low), low, high)
+    k, best, best_clearance = config.push_steps, None, -float("inf")
+    for sign in (1.0, -1.0):
+        def act(t, state, sign=sign):
+            return mid + sign * config.push_share * half * (1.0 if t < k else -1.0 if t < 2 * k else 0.0)
+
+        guess = _rollout(step, start, T, act, low, high)
+        clearance = float((-margin(guess[0][1:])).nan_to_num(-float("inf")).min())
+        if best is None or clearance > best_clearance:
+            best, best_clearance = guess, clearance
+    return best
+
+
+def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None, previous: tuple | None = None):
+    """The guided phase's plan and tracker: :func:`~sbrl.control.trajectory.plan_trajectory` on the model's noise-free step.
+
+    The plan starts at the centre of S0's sampling box, keeps S's box (on ``config.bounded_states``) and
+    ``config.clearance`` outside Su, and maximises the return, from ``config.guess`` (``previous``
+    is the last plan's ``(states, actions)``); ``(plan, tracker)``, the tracker a
+    :class:`~sbrl.control.trajectory.TrajectoryTracker` on the same step (its plan in float32, on the CPU).
+    """
+    spec = model_env.safety_spec
+    step = noise_free_step(model_env)
+    # the planner works in float64 on the CPU; the model's float64 copy lives where the model does
+    if model_env.device != torch.device("cpu"):
+        device_step = step
+        step = lambda s, a: device_step(s.to(model_env.device), a.to(model_env.device)).cpu()  # noqa: E731
+    low_0, high_0 = spec.initial_set.sampling_box()
+    start = ((low_0 + high_0) / 2).double().cpu()
+    low, high = model_env.action_low.double().cpu(), model_env.action_high.double().cpu()
+    box_low, box_high = (v.double().cpu() for v in spec.state_box())
+    if config.bounded_states is not None and any(i >= spec.state_dim for i in config.bounded_states):
+        raise ValueError(f"algo.guide.bounded_states={list(config.bounded_states)} names a coordinate beyond the state's {spec.state_dim}; "
+                         f"give indices 0..{spec.state_dim - 1}, or null (all).")
+    free = torch.ones(spec.state_dim, dtype=torch.bool)
+    free[list(range(spec.state_dim)) if config.bounded_states is None else list(config.bounded_states)] = False
+    inf = torch.tensor(float("inf"), dtype=torch.float64)
+    state_low, state_high = box_low.where(~free, -inf), box_high.where(~free, inf)
+    half_s, half_a = (box_high - box_low) / 2, (high - low) / 2
+    q = [1.0 / float(h) ** 2 for h in half_s] if config.state_weights is None else list(config.state_weights)
+    r = [1.0 / float(h) ** 2 for h in half_a] if config.action_weights is None else list(config.action_weights)
+    if len(q) != spec.state_dim or len(r) != low.numel():
+        raise ValueError(
+            f"algo.guide.state_weights={q} and action_weights={r} must have {spec.state_dim} and {low.numel()} entries "
+            "(one per state and action coordinate), or be null."
+        )
+    spec64 = copy.deepcopy(spec).cpu().double()
+    plan = None
+    guess = _guess(model_env, step, start, policy, config, previous, spec64.unsafe_margin)
+    replan = config.guess == "previous" and previous is not None  # the last plan already keeps the second solve's bounds
+    shares = (config.action_share,) if replan or config.action_share == 1 else (1.0, config.action_share)
+    for share in shares:
+        mid, half = (low + high) / 2, (high - low) / 2
+        plan = plan_trajectory(step, start, model_env.horizon, spec64.reward, mid - share * half, mid + share * half,
+                               state_low=state_low, state_high=state_high, unsafe_margin=spec64.unsafe_margin,
+                               clearance=config.clearance, guess=guess, maxiter=config.maxiter)
+        guess = (plan.states, plan.actions)
+    tracker = TrajectoryTracker(step, plan.states, plan.actions, q, r, low, high)
+    return plan, tracker
+
+
+def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: tuple | None = None,
+                 generator: torch.Generator | None = None, explode_factor: float = 1e3) -> GuideResult:
+    """Plan through the model, track the plan, and fit ``policy`` to the tracker on imagined runs with injected noise.
+
+    1. :func:`plan_through_model`: the plan and its tracker (``previous``: the last plan's
+       ``(states, actions)``, the start of ``config.guess="previous"``).
+    2. For each ``sigma`` of ``config.label_noise`` (a share of the action half-range), the tracker
+       drives ``config.episodes`` imagined runs from S0 through ``model_env`` (its noise, the
+       actions clipped), its actions perturbed by N(0, (sigma * half-range)^2); every visited state
+       is labelled with the tracker's unperturbed action at that step (DART: the perturbations
+       spread the states around the tracker's tube while each label keeps the step index the tracker used).
+    3. ``policy`` (a :class:`~sbrl.modules.DeterministicPolicy`) is fitted to the labels by mean
+       squared error, ``config.fit_steps`` Adam steps of ``config.fit_batch_size`` states, the rate
+       annealed from ``config.fit_lr`` to 0 (cosine), guarded against divergence.
+    4. The fitted policy alone on ``config.episodes`` imagined runs from S0: its imagined safe rate and return.
+
+    The model env's ``rng`` draws the start states and the model's noise, ``generator`` (default
+    the global one) the perturbations and the fit's batches. Returns a :class:`GuideResult`;
+    ``metrics`` holds ``plan_return``, ``plan_defect``, ``plan_clearance``, ``plan_iterations``,
+    ``tracker_safe_rate`` (the unperturbed tracker's imagined safe rate), ``fit_mse`` (the last batch's, in squared action
+    half-ranges), ``imagined_safe_rate``, ``imagined_return`` and ``seconds``.
+
+    Example:
+        >>> from sbrl.envs import KnownModelEnv, make
+        >>> from sbrl.modules import DeterministicPolicy
+        >>> real = make("sde2d")
+        >>> known = KnownModelEnv.from_env(real, batch_size=None, seed=0)
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <...>
+        >>> policy = DeterministicPolicy.from_env(real, hidden=32)
+        >>> config = GuideConfig(clearance=0.3, maxiter=20, episodes=50, label_noise=[0.0, 0.1], fit_steps=1500, fit_batch_size=512)
+        >>> result = guide_policy(known, policy, config, generator=torch.Generator().manual_seed(0))
+        >>> result.plan.min_clearance >= 0.3 - 1e-6, result.metrics["tracker_safe_rate"], result.metrics["imagined_safe_rate"] > 0.9
+        (True, 1.0, True)
+    """
+    if not isinstance(model_env, SDEModelEnv):
+        raise TypeError(f"model_env must be an SDEModelEnv (or KnownModelEnv), got {type(model_env).__name__}.")
+    if not isinstance(config, GuideConfig):
+        raise TypeError(f"config must be a GuideConfig, got {type(config).__name__}.")
+    clock = time.perf_counter()
+    spec, T, device = model_env.safety_spec, model_env.horizon, model_env.device
+    plan, tracker = plan_through_model(model_env, config, policy, previous)
+    tracker = tracker.to(device)
+    half = (model_env.action_high - model_env.action_low) / 2
+    states, labels, tracker_safe = [], [], []
+    with torch.no_grad():
+        for sigma in config.label_noise:
+            actor = _PerturbedTracker(tracker, float(sigma) * half, generator)
+            tracker.restart()
+            traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
+            states.append(torch.cat(actor.states)), labels.append(torch.cat(actor.labels))
+            if sigma == 0:
+                tracker_safe.append(float((traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0).float().mean()))
+    states, labels = torch.cat(states), torch.cat(labels)
+    finite = torch.isfinite(states).all(-1) & torch.isfinite(labels).all(-1)
+    states, labels = states[finite], labels[finite]
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.fit_lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.fit_steps)
+    guard = DivergenceGuard("guided fit", "lower algo.guide.fit_lr", explode_factor)
+    scale = (half ** 2).mean()
+    loss = torch.tensor(float("nan"))
+    for k in range(config.fit_steps):
+        batch = torch.randint(0, states.shape[0], (config.fit_batch_size,), generator=generator, device="cpu").to(states.device)
+        loss = ((policy.module(states[batch]) - labels[batch]) ** 2).mean() / scale
+        guarded_step(optimizer, loss, guard, k)
+        schedule.step()
+    with torch.no_grad():
+        traj = model_env.imagine(policy, spec.sample_initial(config.episodes, model_env.rng), T)
+    metrics = {
+        "plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
+        "plan_iterations": plan.iterations, "tracker_safe_rate": tracker_safe[0] if tracker_safe else float("nan"),
+        "fit_mse": float(loss.detach()),
+        "imagined_safe_rate": float((traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0).float().mean()),
+        "imagined_return": float(traj.get(("next", "reward")).sum(-2).mean()),
+        "seconds": time.perf_counter() - clock,
+    }
+    return GuideResult(plan, tracker, metrics)

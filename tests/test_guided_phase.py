@@ -1,0 +1,103 @@
+"""The guided phase: a plan through the model, its tracker distilled into the policy in imagination, and its place in the loop."""
+
+import pytest
+import torch
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from sbrl.envs import KnownModelEnv, make
+from sbrl.modules import DeterministicPolicy, SoftBarrier
+from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+from sbrl.trainers.guide_phase import GuideConfig, guide_policy, plan_through_model
+from sbrl.trainers.model_phase import collect_transitions
+from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
+
+# sde2d: Su is s2 >= 1.7 (margin positive there); a cheap plan and fit
+SMALL = dict(clearance=0.3, maxiter=20, episodes=50, label_noise=[0.0, 0.1], fit_steps=1500, fit_batch_size=512)
+
+
+def sde2d_pieces(seed=0):
+    torch.manual_seed(seed)
+    real = make("sde2d", batch_size=8, seed=seed)
+    known = KnownModelEnv.from_env(real, batch_size=None, seed=seed)
+    return real, known, DeterministicPolicy.from_env(real, hidden=32)
+
+
+def test_the_guided_policy_imitates_a_safe_tracker_of_a_plan_that_keeps_its_clearance():
+    real, known, policy = sde2d_pieces()
+    before = policy.module(known.safety_spec.sample_initial(64)).detach()
+    result = guide_policy(known, policy, GuideConfig(**SMALL), generator=torch.Generator().manual_seed(0))
+    m = result.metrics
+    assert result.plan.feasible and m["plan_clearance"] >= 0.3 - 1e-6
+    assert m["tracker_safe_rate"] == 1.0 and m["imagined_safe_rate"] >= 0.9
+    # the policy now acts as the tracker does at the start of the plan, and no longer as before
+    s0 = result.plan.states[:1].float()
+    assert float((policy.module(s0).detach() - result.tracker.act(0, s0)).abs().max()) < 0.2 * float(known.action_high.max())
+    assert not torch.allclose(before, policy.module(known.safety_spec.sample_initial(64)).detach())
+
+
+def test_the_push_guess_pushes_away_from_the_unsafe_set():
+    """On sde2d Su lies at large s2; the push whose rollout keeps further from it is the chosen guess."""
+    real, known, policy = sde2d_pieces()
+    config = GuideConfig(**dict(SMALL, maxiter=1))
+    from sbrl.trainers import guide_phase
+
+    spec = known.safety_spec.double()
+    step = guide_phase.noise_free_step(known)
+    start = spec.sample_initial(4096).mean(0).double()
+    states, actions = guide_phase._guess(known, step, start, policy, config, None, spec.unsafe_margin)
+    other = guide_phase._rollout(step, start, known.horizon, lambda t, s: -actions[t], known.action_low.double(), known.action_high.double())
+    assert float(-spec.unsafe_margin(states[1:]).min()) > float(-spec.unsafe_margin(other[0][1:]).min())
+    half = float((known.action_high - known.action_low).max()) / 2
+    assert float(actions[0].abs().max()) == pytest.approx(0.4 * half) and float(actions[-1].abs().max()) == 0.0
+
+
+def test_plan_through_model_checks_the_tracker_weights_against_the_system():
+    real, known, policy = sde2d_pieces()
+    with pytest.raises(ValueError, match="state_weights"):
+        plan_through_model(known, GuideConfig(**dict(SMALL, maxiter=1, state_weights=[1.0, 1.0, 1.0])))
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(iterations=[-1]), "iterations"),
+        (dict(clearance=-0.1), "clearance"),
+        (dict(action_share=0.0), "action_share"),
+        (dict(guess="random"), "guess='random' is unknown"),
+        (dict(label_noise=[]), "label_noise"),
+        (dict(push_share=2.0), "push_share"),
+        (dict(fit_steps=0), "fit_steps"),
+    ],
+)
+def test_bad_guide_configs_are_rejected_with_the_value(bad, match):
+    with pytest.raises(ValueError, match=match):
+        GuideConfig(**bad)
+
+
+def test_a_guided_iteration_replaces_the_policy_phase_and_the_next_plan_starts_from_the_last():
+    real, known, policy = sde2d_pieces()
+    rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+    rb.extend(collect_transitions(real, 400))
+    barrier = SoftBarrier.from_spec(real.safety_spec, hidden=8)
+    sizes = PhaseSizes(barrier_steps=2, policy_steps=2, policy_batch_size=8, imagined_episodes=4)
+    guide = GuideConfig(**dict(SMALL, iterations=[0, 2], guess="previous"))
+
+    def stepper():
+        return SoftBarrierStepper(None, BarrierLoss(barrier, known, policy), SoftBarrierPolicyLoss(policy, barrier, known, horizon=10),
+                                  rb, sizes, seed=0, guide=guide)
+
+    loop = stepper()
+    first = loop.step(None, None)
+    assert "guide/imagined_safe_rate" in first.keys() and not any(k.startswith("policy/") for k in first.keys())
+    plan = loop.last_plan
+    second = loop.step(None, None)
+    assert any(k.startswith("policy/") for k in second.keys()) and not any(k.startswith("guide/") for k in second.keys())
+    # a resumed loop carries the plan that the next guided iteration starts from
+    resumed = stepper()
+    resumed.load_state_dict(loop.state_dict())
+    assert resumed.iteration == 2 and torch.equal(resumed.last_plan[0], plan[0])
+    third = resumed.step(None, None)
+    assert third["guide/plan_clearance"] >= 0.3 - 1e-6
+    with pytest.raises(TypeError, match="GuideConfig"):
+        SoftBarrierStepper(None, BarrierLoss(barrier, known, policy), SoftBarrierPolicyLoss(policy, barrier, known, horizon=10),
+                           rb, sizes, guide={"iterations": [0]})
