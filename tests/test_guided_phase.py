@@ -101,3 +101,16 @@ def test_a_guided_iteration_replaces_the_policy_phase_and_the_next_plan_starts_f
     with pytest.raises(TypeError, match="GuideConfig"):
         SoftBarrierStepper(None, BarrierLoss(barrier, known, policy), SoftBarrierPolicyLoss(policy, barrier, known, horizon=10),
                            rb, sizes, guide={"iterations": [0]})
+
+
+def test_the_planner_smooths_a_norm_reward_only_near_its_kink():
+    from sbrl.trainers.guide_phase import planner_reward
+
+    spec = make("cartpole").safety_spec
+    far = torch.tensor([[3.0, 4.0, 1.0, 1.0]])
+    assert planner_reward(spec, 0.0) == spec.reward
+    smoothed = planner_reward(spec, 0.05)
+    assert float(smoothed(far, torch.zeros(1, 1))) == pytest.approx(float(spec.reward(far, torch.zeros(1, 1))), abs=0.05)
+    at_zero = torch.zeros(1, 4, requires_grad=True)
+    (grad,) = torch.autograd.grad(smoothed(at_zero, torch.zeros(1, 1)).sum(), at_zero)
+    assert float(smoothed(at_zero.detach(), torch.zeros(1, 1))) == 0.0 and torch.isfinite(grad).all() and float(grad.abs().max()) == 0.0

@@ -13,6 +13,7 @@ from torch import nn
 
 from sbrl._validation import check_positive_float, check_positive_int
 from sbrl.control.trajectory import PlannedTrajectory, TrajectoryTracker, noise_free_step, plan_trajectory
+from sbrl.envs.safety_spec import NormReward
 from sbrl.envs.sde_model_env import SDEModelEnv
 from sbrl.trainers.common import DivergenceGuard, guarded_step
 
@@ -56,6 +57,11 @@ class GuideConfig:
         label_noise: the perturbations' standard deviations, as shares of the action half-range,
             one set of ``episodes`` imagined runs each.
         episodes: imagined runs per perturbation.
+        smoothing: a norm reward (:class:`~sbrl.envs.NormReward`, ``-||z||``) is planned as
+            ``-(sqrt(||z||^2 + smoothing^2) - smoothing)``, differentiable where the plan ends (z = 0);
+            0: as it is. Without it SLSQP's result on cartpole jumped with the start's last digits
+            (J -63.3 from (-0.067, -0.55) in float64, -287.1 from the same start rounded to float32);
+            with 0.05 the latter gave -52.5 (the true reward of the plan).
         fit_steps, fit_batch_size, fit_lr: the behaviour-cloning fit (Adam, the rate annealed to 0).
         policy_phase: a guided iteration also runs the loop's policy phase after it.
     """
@@ -71,6 +77,7 @@ class GuideConfig:
     state_weights: Optional[list] = None
     action_weights: Optional[list] = None
     label_noise: list = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])
+    smoothing: float = 0.05
     episodes: int = 2000
     fit_steps: int = 12_000
     fit_batch_size: int = 4096
@@ -88,6 +95,8 @@ class GuideConfig:
             raise ValueError(f"algo.guide.guess={self.guess!r} is unknown; choose one of {', '.join(GUESSES)}.")
         if not self.label_noise or not all(isinstance(s, (int, float)) and s >= 0 for s in self.label_noise):
             raise ValueError(f"algo.guide.label_noise={list(self.label_noise)!r} is invalid: expected a non-empty list of shares >= 0.")
+        if not (isinstance(self.smoothing, (int, float)) and self.smoothing >= 0):
+            raise ValueError(f"algo.guide.smoothing={self.smoothing!r} is invalid: expected a number >= 0 (0: the reward as it is).")
         if not (isinstance(self.push_share, (int, float)) and 0 <= self.push_share <= 1):
             raise ValueError(f"algo.guide.push_share={self.push_share!r} is invalid: expected a share of the action half-range in [0, 1].")
         if self.bounded_states is not None and not all(isinstance(i, int) and i >= 0 for i in self.bounded_states):
@@ -156,6 +165,18 @@ def _guess(model_env: SDEModelEnv, step, start: torch.Tensor, policy, config: Gu
     return best
 
 
+def planner_reward(spec, smoothing: float):
+    """The reward the planner maximises: ``spec.reward``, with a :class:`~sbrl.envs.NormReward` smoothed at 0 by ``smoothing``."""
+    if smoothing == 0 or not isinstance(spec.reward_fn, NormReward):
+        return spec.reward
+    dims, eps = list(spec.reward_fn.dims), float(smoothing)
+
+    def reward(states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return -(torch.sqrt((states[..., dims] ** 2).sum(-1) + eps**2) - eps)
+
+    return reward
+
+
 def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None, previous: tuple | None = None):
     """The guided phase's plan and tracker: :func:`~sbrl.control.trajectory.plan_trajectory` on the model's noise-free step.
 
@@ -190,16 +211,18 @@ def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None,
             "(one per state and action coordinate), or be null."
         )
     spec64 = copy.deepcopy(spec).cpu().double()
-    plan = None
+    reward, plan = planner_reward(spec64, config.smoothing), None
     guess = _guess(model_env, step, start, policy, config, previous, spec64.unsafe_margin)
     replan = config.guess == "previous" and previous is not None  # the last plan already keeps the second solve's bounds
     shares = (config.action_share,) if replan or config.action_share == 1 else (1.0, config.action_share)
     for share in shares:
         mid, half = (low + high) / 2, (high - low) / 2
-        plan = plan_trajectory(step, start, model_env.horizon, spec64.reward, mid - share * half, mid + share * half,
+        plan = plan_trajectory(step, start, model_env.horizon, reward, mid - share * half, mid + share * half,
                                state_low=state_low, state_high=state_high, unsafe_margin=spec64.unsafe_margin,
                                clearance=config.clearance, guess=guess, maxiter=config.maxiter)
         guess = (plan.states, plan.actions)
+    with torch.no_grad():  # the plan's own return under the true reward
+        plan.total_reward = float(spec64.reward(plan.states[:-1], plan.actions).sum())
     tracker = TrajectoryTracker(step, plan.states, plan.actions, q, r, low, high)
     return plan, tracker
 
