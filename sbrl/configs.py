@@ -221,6 +221,9 @@ class SoftBarrierAlgoConfig:
     # model (sbrl.envs.KnownModelEnv: no model phase, Delta 0), the ablation that isolates the policy phase
     model: str = "learned"
     exploration_std: float = 0.1  # the collector's Gaussian action noise, a fraction of the action half-range
+    # the first batches' actions are uniformly random (TorchRL's init_random_frames): the first model's
+    # data then spans the action range, not one random policy's narrow band; 0: the policy from the start
+    init_random_batches: int = 0
     barrier: BarrierLossConfig = field(default_factory=BarrierLossConfig)
     policy: SoftBarrierPolicyLossConfig = field(default_factory=SoftBarrierPolicyLossConfig)
     expectation: GaussianExpectationConfig = field(default_factory=GaussianExpectationConfig)

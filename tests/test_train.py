@@ -196,6 +196,9 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("algo.loop.model_data=most", "model_data='most' is unknown"),
         ("algo.bound.state_space_share=2", "algo.bound.state_space_share=2"),
         ("algo.bound.lr_schedule=linear", r"algo.bound.lr_schedule=.linear. is unknown; choose one of constant, cosine"),
+        ("algo.init_random_batches=-1", "algo.init_random_batches=-1 is invalid"),
+        ("algo.guide.clearance=-1", "algo.guide.clearance=-1.0 is invalid"),
+        ("algo.guide.guess=random", "algo.guide.guess='random' is unknown"),
     ],
 )
 def test_impossible_config_is_rejected_before_training(tmp_path, override, message):
@@ -227,6 +230,19 @@ def test_imagined_last_model_rule_rescores_every_iteration_and_reports_the_best(
     assert [r["iteration"] for r in selection["rescored"]] == [0, 1] and metrics["real_env_steps"] == 1600
     best = max(selection["rescored"], key=lambda r: (r["safe_rate"] >= 0.999, r["safe_rate"] if r["safe_rate"] < 0.999 else 0, r["return_mean"]))
     assert selection["iteration"] == best["iteration"]
+
+
+def test_the_first_random_batches_ignore_the_policy():
+    from tensordict.nn import TensorDictModule
+    from sbrl.envs import make
+    from sbrl.trainers.algorithms.common import make_collector
+
+    real = make("cartpole", batch_size=4, seed=0)
+    still = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 1), ["observation"], ["action"])
+    collector = make_collector(train_config(), real, still, 400, 800, lambda: 0, init_random_frames=400)
+    first, second = (batch["action"].abs() for batch in collector)
+    collector.shutdown()
+    assert float(first.mean()) > 5 and float(first.max()) <= 20 and float(second.max()) == 0
 
 
 def test_policy_init_starts_from_saved_weights_and_rejects_what_does_not_fit(tmp_path):

@@ -110,8 +110,13 @@ class ProgressDescription(TrainerHookBase):
         trainer.register_op("post_steps_log", self)
 
 
-def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, total_frames: int, iteration: Callable[[], int]) -> Collector:
-    """One TorchRL ``Collector`` for the run, reseeding the real env and torch from ``(seed, iteration)`` before each batch."""
+def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, total_frames: int, iteration: Callable[[], int],
+                   init_random_frames: int = 0) -> Collector:
+    """One TorchRL ``Collector`` for the run, reseeding the real env and torch from ``(seed, iteration)`` before each batch.
+
+    Its first ``init_random_frames`` frames take uniformly random actions from the env's action spec
+    (TorchRL's ``init_random_frames``) instead of the policy's.
+    """
 
     def reseed() -> None:
         # iteration k's real data depends on (seed, k) and the policy only, so a resumed run collects
@@ -123,6 +128,7 @@ def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, tot
     return Collector(
         real_env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
         reset_at_each_iter=True, pre_collect_hook=reseed, auto_register_policy_transforms=False,
+        init_random_frames=init_random_frames or None,
     )
 
 

@@ -153,6 +153,8 @@ class SoftBarrierAlgorithm:
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
         check_input_features("algo.networks.policy_features", algo.networks.policy_features)
+        if not isinstance(algo.init_random_batches, int) or algo.init_random_batches < 0:
+            raise ValueError(f"algo.init_random_batches={algo.init_random_batches!r} is invalid: expected an integer >= 0 (0: the policy collects from the start).")
         init = algo.networks.policy_init
         if init is not None and not Path(init).is_file():
             raise FileNotFoundError(
@@ -231,6 +233,7 @@ class SoftBarrierAlgorithm:
         collector = make_collector(
             cfg, real, exploration_policy(policy, real.action_spec, algo.exploration_std),
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
+            init_random_frames=max(0, int(algo.init_random_batches) * frames_per_batch - done_frames),
         )
         trainer = stock_trainer(cfg, collector, policy_loss, stepper, total_frames, run_dir)
         mismatch = ModelMismatchHook(real, model_env, policy, seed=derived_seed(cfg.seed, SeedStream.MODEL_MISMATCH))
