@@ -57,11 +57,17 @@ class GuideConfig:
         label_noise: the perturbations' standard deviations, as shares of the action half-range,
             one set of ``episodes`` imagined runs each.
         episodes: imagined runs per perturbation.
+        model_noise: the imagined runs of the distillation sample the model's diffusion (``True``) or
+            follow its drift, spread by the perturbations alone (``False``): a model fitted on
+            little data predicts a wide diffusion (its step error), which spreads the runs beyond
+            the tracker's reach.
         smoothing: a norm reward (:class:`~sbrl.envs.NormReward`, ``-||z||``) is planned as
             ``-(sqrt(||z||^2 + smoothing^2) - smoothing)``, differentiable where the plan ends (z = 0);
             0: as it is. Without it SLSQP's result on cartpole jumped with the start's last digits
-            (J -63.3 from (-0.067, -0.55) in float64, -287.1 from the same start rounded to float32);
-            with 0.05 the latter gave -52.5 (the true reward of the plan).
+            (J -63.3 after both solves from (-0.067, -0.55) in float64, -287.1 from the same start
+            rounded to float32);
+            with 0.05 the latter gave -52.5 in the first solve and -62.4 after the second (the
+            plans' true reward).
         fit_steps, fit_batch_size, fit_lr: the behaviour-cloning fit (Adam, the rate annealed to 0).
         policy_phase: a guided iteration also runs the loop's policy phase after it.
     """
@@ -78,6 +84,7 @@ class GuideConfig:
     action_weights: Optional[list] = None
     label_noise: list = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])
     smoothing: float = 0.05
+    model_noise: bool = True
     episodes: int = 2000
     fit_steps: int = 12_000
     fit_batch_size: int = 4096
@@ -272,14 +279,18 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
     tracker = tracker.to(device)
     half = (model_env.action_high - model_env.action_low) / 2
     states, labels, tracker_safe = [], [], []
-    with torch.no_grad():
-        for sigma in config.label_noise:
-            actor = _PerturbedTracker(tracker, float(sigma) * half, generator)
-            tracker.restart()
-            traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
-            states.append(torch.cat(actor.states)), labels.append(torch.cat(actor.labels))
-            if sigma == 0:
-                tracker_safe.append(float((traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0).float().mean()))
+    noise, model_env.process_noise = model_env.process_noise, model_env.process_noise and config.model_noise
+    try:
+        with torch.no_grad():
+            for sigma in config.label_noise:
+                actor = _PerturbedTracker(tracker, float(sigma) * half, generator)
+                tracker.restart()
+                traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
+                states.append(torch.cat(actor.states)), labels.append(torch.cat(actor.labels))
+                if sigma == 0:
+                    tracker_safe.append(float((traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0).float().mean()))
+    finally:
+        model_env.process_noise = noise
     states, labels = torch.cat(states), torch.cat(labels)
     finite = torch.isfinite(states).all(-1) & torch.isfinite(labels).all(-1)
     states, labels = states[finite], labels[finite]
