@@ -232,6 +232,16 @@ def test_imagined_last_model_rule_rescores_every_iteration_and_reports_the_best(
     assert selection["iteration"] == best["iteration"]
 
 
+def test_the_cartpole_swing_preset_composes_into_a_valid_guide():
+    from sbrl.trainers.algorithms.soft_barrier import guide_config
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train", overrides=["env=cartpole", "algo.model=known", "+guide=cartpole_swing"])
+    guide = guide_config(cfg.algo)
+    assert guide.iterations == [0] and guide.clearance == 0.6 and guide.bounded_states == [2, 3]
+    assert cfg.env.iterations == 4 and cfg.algo.loop.policy_lr == 1e-4
+
+
 def test_the_first_random_batches_ignore_the_policy():
     from tensordict.nn import TensorDictModule
     from sbrl.envs import make
