@@ -7,7 +7,8 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from sbrl.envs import KnownModelEnv, make
 from sbrl.modules import DeterministicPolicy, SoftBarrier
 from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
-from sbrl.trainers.guide_phase import GuideConfig, guide_policy, plan_through_model
+from sbrl.control.trajectory import TrajectoryTracker
+from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, guide_policy, plan_through_model
 from sbrl.trainers.model_phase import collect_transitions
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
 
@@ -74,18 +75,23 @@ def test_bad_guide_configs_are_rejected_with_the_value(bad, match):
         GuideConfig(**bad)
 
 
-def test_a_guided_iteration_replaces_the_policy_phase_and_the_next_plan_starts_from_the_last():
+def guided_loop(guide):
+    """sde2d's real env and policy, and a maker of short loops (the known model) with ``guide`` and a given collection policy."""
     real, known, policy = sde2d_pieces()
     rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
     rb.extend(collect_transitions(real, 400))
     barrier = SoftBarrier.from_spec(real.safety_spec, hidden=8)
     sizes = PhaseSizes(barrier_steps=2, policy_steps=2, policy_batch_size=8, imagined_episodes=4)
-    guide = GuideConfig(**dict(SMALL, iterations=[0, 2], guess="previous"))
 
-    def stepper():
+    def stepper(collection=None, guide=guide):
         return SoftBarrierStepper(None, BarrierLoss(barrier, known, policy), SoftBarrierPolicyLoss(policy, barrier, known, horizon=10),
-                                  rb, sizes, seed=0, guide=guide)
+                                  rb, sizes, seed=0, guide=guide, collection=collection)
 
+    return real, known, policy, stepper
+
+
+def test_a_guided_iteration_replaces_the_policy_phase_and_the_next_plan_starts_from_the_last():
+    real, known, policy, stepper = guided_loop(GuideConfig(**dict(SMALL, iterations=[0, 2], guess="previous")))
     loop = stepper()
     first = loop.step(None, None)
     assert "guide/imagined_safe_rate" in first.keys() and not any(k.startswith("policy/") for k in first.keys())
@@ -99,8 +105,7 @@ def test_a_guided_iteration_replaces_the_policy_phase_and_the_next_plan_starts_f
     third = resumed.step(None, None)
     assert third["guide/plan_clearance"] >= 0.3 - 1e-6
     with pytest.raises(TypeError, match="GuideConfig"):
-        SoftBarrierStepper(None, BarrierLoss(barrier, known, policy), SoftBarrierPolicyLoss(policy, barrier, known, horizon=10),
-                           rb, sizes, guide={"iterations": [0]})
+        stepper(guide={"iterations": [0]})
 
 
 def test_the_planner_smooths_a_norm_reward_only_near_its_kink():
@@ -114,3 +119,46 @@ def test_the_planner_smooths_a_norm_reward_only_near_its_kink():
     at_zero = torch.zeros(1, 4, requires_grad=True)
     (grad,) = torch.autograd.grad(smoothed(at_zero, torch.zeros(1, 1)).sum(), at_zero)
     assert float(smoothed(at_zero.detach(), torch.zeros(1, 1))) == 0.0 and torch.isfinite(grad).all() and float(grad.abs().max()) == 0.0
+
+
+def test_a_tracker_acts_at_a_step_per_state_as_at_each_step_alone():
+    real, known, policy = sde2d_pieces()
+    _, tracker = plan_through_model(known, GuideConfig(**SMALL))
+    states, steps = known.safety_spec.sample_initial(5), torch.tensor([0, 3, 7, 1000, 3])
+    rows = torch.stack([tracker.act(int(t), s[None])[0] for t, s in zip(steps, states)])
+    assert torch.allclose(tracker.act(steps, states), rows)
+    with pytest.raises(ValueError, match="one step per state"):
+        tracker.act(steps[:3], states)
+    copy = TrajectoryTracker.from_buffers(tracker.state_dict())
+    assert torch.equal(copy.act(steps, states), tracker.act(steps, states))
+
+
+def test_with_real_distillation_the_tracker_collects_the_next_batches_and_the_policy_learns_their_labels():
+    real, known, policy, stepper = guided_loop(GuideConfig(**dict(SMALL, iterations=[0], distil_on="real")))  # two shares: two batches
+
+    def batch(collection):
+        return real.rollout(real.horizon, collection, break_when_any_done=False)
+
+    collection = GuidedCollectionPolicy(policy)
+    loop = stepper(collection)
+    first = loop.step(None, None)
+    assert first["guide/tracker_safe_rate"] == 1.0 and "guide/fit_mse" not in first.keys()
+    assert not any(k.startswith("policy/") for k in first.keys()) and collection.armed and loop.armed_share == 0.0
+    tracked = batch(collection)
+    start = tracked["observation"][:, 0]
+    assert torch.allclose(tracked["action"][:, 0], loop.tracker.act(0, start))  # the first share is 0: the tracker itself
+    second = loop.step(None, tracked)
+    assert not any(k.startswith(("policy/", "guide/")) for k in second.keys()) and loop.armed_share == 0.1
+    saved = loop.state_dict()
+    third = loop.step(None, batch(collection))
+    assert third["guide/labelled_states"] == 2 * 8 * real.horizon and not collection.armed
+    assert float((policy.module(start).detach() - loop.last_plan[1][0].float()).abs().max()) < 0.2 * float(known.action_high.max())
+    assert any(k.startswith("policy/") for k in loop.step(None, batch(collection)).keys())
+    # a run killed between the tracker's batches resumes armed, with the labels it had
+    again = GuidedCollectionPolicy(policy)
+    resumed = stepper(again)
+    resumed.load_state_dict(saved)
+    assert again.armed and resumed.armed_share == 0.1 and resumed.shares_left == []
+    assert torch.equal(resumed.labelled[0][0], tracked["observation"].transpose(0, 1).reshape(-1, 2))  # recorded step by step
+    with pytest.raises(ValueError, match="exactly when"):
+        stepper(None)

@@ -199,6 +199,7 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("algo.init_random_batches=-1", "algo.init_random_batches=-1 is invalid"),
         ("algo.guide.clearance=-1", "algo.guide.clearance=-1.0 is invalid"),
         ("algo.guide.guess=random", "algo.guide.guess='random' is unknown"),
+        ("algo.guide.distil_on=dreams", "algo.guide.distil_on='dreams' is unknown"),
     ],
 )
 def test_impossible_config_is_rejected_before_training(tmp_path, override, message):
@@ -240,6 +241,35 @@ def test_the_cartpole_swing_preset_composes_into_a_valid_guide():
     guide = guide_config(cfg.algo)
     assert guide.iterations == [0] and guide.clearance == 0.6 and guide.bounded_states == [2, 3]
     assert cfg.env.iterations == 4 and cfg.algo.loop.policy_lr == 1e-4
+
+
+def test_real_distillation_schedules_are_checked_against_the_run():
+    from sbrl.trainers.algorithms.soft_barrier import check_real_distillation
+    from sbrl.trainers.guide_phase import GuideConfig
+
+    two = dict(distil_on="real", label_noise=[0.0, 0.1])
+    check_real_distillation(GuideConfig(iterations=[0, 3], **two), iterations=6)
+    with pytest.raises(ValueError, match="the next plan can come at iteration 3 at the earliest"):
+        check_real_distillation(GuideConfig(iterations=[0, 2], **two), iterations=6)
+    with pytest.raises(ValueError, match="raise env.iterations to at least 6"):
+        check_real_distillation(GuideConfig(iterations=[0, 3], **two), iterations=5)
+
+
+def test_with_real_distillation_the_collector_runs_the_tracker_and_the_policy_is_fitted_to_it(tmp_path):
+    import csv
+
+    from sbrl.envs import make
+
+    cfg = train_config("env.iterations=3", "algo.guide.iterations=[0]", "algo.guide.distil_on=real", "algo.guide.label_noise=[0.0]",
+                       "algo.guide.clearance=0.3", "algo.guide.maxiter=20", "algo.guide.episodes=50", "algo.guide.fit_steps=200",
+                       "algo.guide.fit_batch_size=256")
+    metrics = run_training(cfg, tmp_path)
+    scalars = next((tmp_path / "logs").glob("*")) / "scalars" / "guide"
+    with open(scalars / "labelled_states.csv") as f:
+        (step, labelled), = list(csv.reader(f))
+    per_batch = cfg.env.real.batch_size * make("sde2d").horizon
+    assert int(float(step)) == 2 * per_batch and int(float(labelled)) == per_batch   # fitted after the tracker's batch, on its states
+    assert metrics["real_env_steps"] == 3 * per_batch
 
 
 def test_the_first_random_batches_ignore_the_policy():

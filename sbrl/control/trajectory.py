@@ -293,6 +293,19 @@ class TrajectoryTracker(nn.Module):
         self.register_buffer("high", torch.as_tensor(action_high, dtype=torch.float32).reshape(-1))
         self.t = 0
 
+    @classmethod
+    def from_buffers(cls, buffers: dict) -> "TrajectoryTracker":
+        """A tracker from another's ``state_dict()`` (its plan, gains and bounds), without solving the LQR again (a checkpoint's)."""
+        missing = {"gains", "states", "actions", "low", "high"} - set(buffers)
+        if missing:
+            raise KeyError(f"the tracker's buffers lack {sorted(missing)}; give a TrajectoryTracker's state_dict().")
+        tracker = cls.__new__(cls)
+        nn.Module.__init__(tracker)
+        for name in ("gains", "states", "actions", "low", "high"):
+            tracker.register_buffer(name, torch.as_tensor(buffers[name]).float().clone())
+        tracker.t = 0
+        return tracker
+
     @property
     def horizon(self) -> int:
         return int(self.actions.shape[0])
@@ -305,8 +318,18 @@ class TrajectoryTracker(nn.Module):
         """The tracker's action at step ``t`` for a batch of states ``(*batch, d)``."""
         return self.unclamped(t, state).clamp(self.low, self.high)
 
-    def unclamped(self, t: int, state: torch.Tensor) -> torch.Tensor:
-        """``U_t - K_t (s - S_t)`` before the clip: outside the bounds, the state is beyond the tracker's linear regime."""
+    def unclamped(self, t, state: torch.Tensor) -> torch.Tensor:
+        """``U_t - K_t (s - S_t)`` before the clip: outside the bounds, the state is beyond the tracker's linear regime.
+
+        ``t`` is one step for the whole batch (an int), or a step per state (an integer tensor of
+        the batch's shape, e.g. a collector's ``step_count``); steps beyond the plan use its last.
+        """
+        if isinstance(t, torch.Tensor) and t.numel() > 1:
+            if t.shape != state.shape[:-1]:
+                raise ValueError(f"t has shape {tuple(t.shape)}; expected one step per state, {tuple(state.shape[:-1])}.")
+            k = t.long().clamp(0, self.horizon - 1)
+            error = (state - self.states[k]).unsqueeze(-1)
+            return self.actions[k] - (self.gains[k] @ error).squeeze(-1)
         k = min(max(int(t), 0), self.horizon - 1)
         return self.actions[k] - (state - self.states[k]) @ self.gains[k].T
 

@@ -1,4 +1,4 @@
-"""The guided phase: a trajectory planned through the model, tracked, and distilled into the policy in imagination."""
+"""The guided phase: a trajectory planned through the model, tracked, and distilled into the policy (in imagination or on real runs)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 
 from sbrl._validation import check_positive_float, check_positive_int
@@ -18,6 +18,7 @@ from sbrl.envs.sde_model_env import SDEModelEnv
 from sbrl.trainers.common import DivergenceGuard, guarded_step
 
 GUESSES = ("zero", "push", "policy", "previous")
+DISTIL_ON = ("imagined", "real")
 
 
 @dataclass
@@ -70,6 +71,16 @@ class GuideConfig:
             plans' true reward).
         fit_steps, fit_batch_size, fit_lr: the behaviour-cloning fit (Adam, the rate annealed to 0).
         policy_phase: a guided iteration also runs the loop's policy phase after it.
+        distil_on: where the tracker's labelled states come from. ``"imagined"`` (the default):
+            imagined runs through the model, as above, in the guided iteration itself.
+            ``"real"``: the tracker itself, its actions perturbed by ``label_noise[j]``, collects
+            the next ``len(label_noise)`` real batches in place of the policy (one share each;
+            :class:`GuidedCollectionPolicy`, every step counted as real data), and the policy is
+            fitted to its unperturbed actions at those batches' states after the last of them;
+            the policy phase rests meanwhile. A model fitted on little data plans a tracker that
+            works on the real system where the policy distilled in that model's imagination does
+            not: on cartpole, after one batch of random forces, the tracker was 100% safe and
+            balanced on real runs, the policy distilled in imagination 41% safe (README).
     """
 
     iterations: list = field(default_factory=list)
@@ -90,8 +101,11 @@ class GuideConfig:
     fit_batch_size: int = 4096
     fit_lr: float = 1e-3
     policy_phase: bool = False
+    distil_on: str = "imagined"
 
     def __post_init__(self):
+        if self.distil_on not in DISTIL_ON:
+            raise ValueError(f"algo.guide.distil_on={self.distil_on!r} is unknown; choose one of {', '.join(DISTIL_ON)}.")
         if not all(isinstance(k, int) and k >= 0 for k in self.iterations):
             raise ValueError(f"algo.guide.iterations={list(self.iterations)!r} is invalid: expected outer iteration indices >= 0 (0: the first).")
         if not (isinstance(self.clearance, (int, float)) and self.clearance >= 0):
@@ -288,12 +302,53 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
                 traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
                 states.append(torch.cat(actor.states)), labels.append(torch.cat(actor.labels))
                 if sigma == 0:
-                    tracker_safe.append(float((traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0).float().mean()))
+                    tracker_safe.append(_safe_share(traj))
     finally:
         model_env.process_noise = noise
-    states, labels = torch.cat(states), torch.cat(labels)
+    metrics = {
+        "plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
+        "plan_iterations": plan.iterations, "tracker_safe_rate": tracker_safe[0] if tracker_safe else float("nan"),
+    }
+    metrics.update(distil_policy(model_env, policy, torch.cat(states), torch.cat(labels), config, generator, explode_factor))
+    metrics["seconds"] = time.perf_counter() - clock
+    return GuideResult(plan, tracker, metrics)
+
+
+def _safe_share(traj) -> float:
+    return float((traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0).float().mean())
+
+
+def plan_metrics(model_env: SDEModelEnv, plan: PlannedTrajectory, tracker: TrajectoryTracker, episodes: int) -> dict:
+    """The plan's numbers and the unperturbed tracker's safe share on ``episodes`` noise-free imagined runs from S0."""
+    noise, model_env.process_noise = model_env.process_noise, False
+    try:
+        tracker.restart()
+        with torch.no_grad():
+            traj = model_env.imagine(TensorDictModule(tracker, ["observation"], ["action"]),
+                                     model_env.safety_spec.sample_initial(episodes, model_env.rng), model_env.horizon)
+    finally:
+        model_env.process_noise = noise
+    return {"plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
+            "plan_iterations": plan.iterations, "tracker_safe_rate": _safe_share(traj)}
+
+
+def distil_policy(model_env: SDEModelEnv, policy, states: torch.Tensor, labels: torch.Tensor, config: GuideConfig,
+                  generator: torch.Generator | None = None, explode_factor: float = 1e3) -> dict:
+    """Fit ``policy`` to the tracker's ``labels`` at ``states`` by mean squared error; its numbers on the model.
+
+    ``config.fit_steps`` Adam steps of ``config.fit_batch_size`` states (drawn by ``generator``), the
+    rate annealed from ``config.fit_lr`` to 0 (cosine), guarded against divergence; rows with a
+    non-finite state or label are dropped. Returns ``fit_mse`` (the last batch's, in squared action
+    half-ranges), ``labelled_states``, and the fitted policy's ``imagined_safe_rate`` and
+    ``imagined_return`` on ``config.episodes`` imagined runs from S0 (the model's noise as the loop has it).
+    """
+    if states.ndim != 2 or labels.ndim != 2 or states.shape[0] != labels.shape[0]:
+        raise ValueError(f"states {tuple(states.shape)} and labels {tuple(labels.shape)} must be (n, state_dim) and (n, action_dim).")
     finite = torch.isfinite(states).all(-1) & torch.isfinite(labels).all(-1)
     states, labels = states[finite], labels[finite]
+    if states.shape[0] == 0:
+        raise ValueError("no finite labelled state to fit the policy to; the tracker's runs diverged (lower algo.guide.label_noise).")
+    half = (model_env.action_high - model_env.action_low) / 2
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.fit_lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.fit_steps)
     guard = DivergenceGuard("guided fit", "lower algo.guide.fit_lr", explode_factor)
@@ -305,13 +360,77 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
         guarded_step(optimizer, loss, guard, k)
         schedule.step()
     with torch.no_grad():
-        traj = model_env.imagine(policy, spec.sample_initial(config.episodes, model_env.rng), T)
-    metrics = {
-        "plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
-        "plan_iterations": plan.iterations, "tracker_safe_rate": tracker_safe[0] if tracker_safe else float("nan"),
-        "fit_mse": float(loss.detach()),
-        "imagined_safe_rate": float((traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0).float().mean()),
-        "imagined_return": float(traj.get(("next", "reward")).sum(-2).mean()),
-        "seconds": time.perf_counter() - clock,
-    }
-    return GuideResult(plan, tracker, metrics)
+        traj = model_env.imagine(policy, model_env.safety_spec.sample_initial(config.episodes, model_env.rng), model_env.horizon)
+    return {"fit_mse": float(loss.detach()), "labelled_states": int(states.shape[0]), "imagined_safe_rate": _safe_share(traj),
+            "imagined_return": float(traj.get(("next", "reward")).sum(-2).mean())}
+
+
+class GuidedCollectionPolicy(TensorDictModuleBase):
+    """The real collector's policy: ``policy``, or while armed a plan's tracker with perturbed actions (DART on real runs).
+
+    Armed (:meth:`arm`), it acts as ``tracker`` at each env's ``step_count``, its action perturbed
+    by N(0, sigma^2) per coordinate (torch's global generator, which the collector reseeds per
+    batch) and clipped to the tracker's bounds, and it records every (observation, unperturbed
+    action) pair; :meth:`take` returns and clears them. Disarmed, it is ``policy``. The guided phase
+    with ``algo.guide.distil_on="real"`` arms it for the batches after a plan.
+
+    Args:
+        policy: the collector's policy otherwise (a TensorDict module writing ``"action"``).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule, TensorDictModuleBase
+        >>> zero = TensorDictModule(lambda o: torch.zeros(o.shape[0], 1), ["observation"], ["action"])
+        >>> collect = GuidedCollectionPolicy(zero)
+        >>> tracker = TrajectoryTracker(lambda s, a: s + 0.1 * a, torch.zeros(3, 1), torch.ones(2, 1), [1.0], [0.1], [-2.0], [2.0])
+        >>> collect.arm(tracker, sigma=0.0)
+        >>> td = collect(TensorDict({"observation": torch.zeros(4, 1), "step_count": torch.zeros(4, 1, dtype=torch.long)}, [4]))
+        >>> td["action"].squeeze(-1).tolist(), collect.take()[1].shape
+        ([1.0, 1.0, 1.0, 1.0], torch.Size([4, 1]))
+        >>> collect.disarm(); float(collect(td)["action"].abs().sum())
+        0.0
+    """
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+        self.in_keys = list(dict.fromkeys([*policy.in_keys, "step_count"]))
+        self.out_keys = list(policy.out_keys)
+        self.tracker, self.sigma = None, 0.0
+        self._states, self._labels = [], []
+
+    @property
+    def armed(self) -> bool:
+        return self.tracker is not None
+
+    def arm(self, tracker: TrajectoryTracker, sigma) -> None:
+        """Act as ``tracker`` with its actions perturbed by N(0, ``sigma``^2) (a number or one per action coordinate)."""
+        if not isinstance(tracker, TrajectoryTracker):
+            raise TypeError(f"tracker must be a TrajectoryTracker, got {type(tracker).__name__}.")
+        self.tracker, self.sigma = tracker, sigma
+
+    def disarm(self) -> None:
+        """Act as the wrapped policy again."""
+        self.tracker = None
+
+    def take(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The (observation, unperturbed tracker action) pairs recorded since the last call, as ``(n, d)`` and ``(n, m)``; clears them."""
+        if not self._states:
+            raise RuntimeError("no labelled state was recorded: arm() the policy and collect a batch first.")
+        states, labels = torch.cat(self._states), torch.cat(self._labels)
+        self._states, self._labels = [], []
+        return states, labels
+
+    def forward(self, tensordict):
+        if self.tracker is None:
+            return self.policy(tensordict)
+        observation = tensordict.get("observation")
+        steps = tensordict.get("step_count").reshape(observation.shape[:-1])
+        tracker = self.tracker.to(observation.device)
+        label = tracker.act(steps if steps.numel() > 1 else int(steps.reshape(())), observation)
+        sigma = torch.as_tensor(self.sigma, dtype=label.dtype, device=label.device)
+        action = (label + sigma * torch.randn(label.shape, dtype=label.dtype, device=label.device)).clamp(tracker.low, tracker.high)
+        self._states.append(observation.reshape(-1, observation.shape[-1]).detach().clone())
+        self._labels.append(label.reshape(-1, label.shape[-1]).detach().clone())
+        tensordict.set("action", action)
+        return tensordict

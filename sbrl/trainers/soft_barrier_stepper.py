@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 
 import torch
@@ -10,6 +11,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.trainers import OptimizationStepper
 
 from sbrl._validation import check_fraction, check_positive_float, check_positive_int
+from sbrl.control.trajectory import TrajectoryTracker
 from sbrl.envs.sets import Box
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.common import policy_action
@@ -19,7 +21,7 @@ from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
-from sbrl.trainers.guide_phase import GuideConfig, guide_policy
+from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, distil_policy, guide_policy, plan_metrics, plan_through_model
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
 
@@ -156,6 +158,11 @@ class SoftBarrierStepper(OptimizationStepper):
     2. with a ``guide`` whose ``iterations`` hold this one, first replaces the policy by the
        guided phase (:func:`~sbrl.trainers.guide_phase.guide_policy`: a plan through the model,
        tracked and distilled in imagination), and skips step 3 unless ``guide.policy_phase``;
+       with ``guide.distil_on="real"`` it plans and tracks only, arms ``collection`` (the real
+       collector's :class:`~sbrl.trainers.guide_phase.GuidedCollectionPolicy`) with the tracker
+       for the next ``len(guide.label_noise)`` batches, one perturbation each, and after the
+       last of them fits the policy to the tracker's actions at their states (step 3 rests from
+       the plan to that fit);
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
        (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen), and with
        ``sizes.policy_bootstrap`` the value after each of them (``value_loss``),
@@ -178,6 +185,8 @@ class SoftBarrierStepper(OptimizationStepper):
         clock (PhaseClock, optional): sums each phase's wall time (``model``, ``barrier``, ``policy``); default a clock of its own.
         value_loss (ImaginedValueLoss, optional): the value's loss, exactly when ``sizes.policy_bootstrap``.
         guide (GuideConfig, optional): the guided phase's iterations and settings (default: none).
+        collection (GuidedCollectionPolicy, optional): the real collector's policy, needed exactly
+            when ``guide.distil_on == "real"``.
 
     Example:
         >>> from torchrl.data import LazyTensorStorage
@@ -208,6 +217,7 @@ class SoftBarrierStepper(OptimizationStepper):
         clock=None,
         value_loss: ImaginedValueLoss | None = None,
         guide: GuideConfig | None = None,
+        collection: GuidedCollectionPolicy | None = None,
     ):
         for name, value, cls in (
             ("model_loss", model_loss, (SDEModelLoss, type(None))),
@@ -242,7 +252,18 @@ class SoftBarrierStepper(OptimizationStepper):
         if guide is not None and not isinstance(guide, GuideConfig):
             raise TypeError(f"guide must be a GuideConfig or None, got {type(guide).__name__}.")
         self.guide = guide
+        real = guide is not None and guide.distil_on == "real"
+        if real != (collection is not None) or not isinstance(collection, (GuidedCollectionPolicy, type(None))):
+            raise ValueError(
+                "a GuidedCollectionPolicy collection is needed exactly when guide.distil_on='real' (the tracker collects the real batches); "
+                f"got distil_on={None if guide is None else guide.distil_on!r} and collection={type(collection).__name__}."
+            )
+        self.collection = collection
         self.last_plan = None
+        self.tracker = None  # the tracker collecting real batches (distil_on="real")
+        self.shares_left = []  # its perturbations (shares of the action half-range) for the batches still to come
+        self.labelled = []  # the (states, labels) of its batches collected so far
+        self.armed_share = None  # the perturbation of the batch it collects next
 
     def _reseed(self) -> None:
         k = self.iteration
@@ -320,12 +341,30 @@ class SoftBarrierStepper(OptimizationStepper):
 
         policy = self.policy_loss.policy
         guided = self.guide is not None and self.iteration in self.guide.iterations
-        if guided:
-            generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, SeedStream.GUIDE))
+        generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, SeedStream.GUIDE))
+        tracking = self.tracker is not None  # the batch just collected was the tracker's
+        if tracking:
+            self.labelled.append(self.collection.take())
+            if not self.shares_left:
+                states, labels = (torch.cat(parts).to(self.model_env.device) for parts in zip(*self.labelled))
+                out = self.clock.timed("guide", distil_policy, self.model_env, policy, states, labels, self.guide, generator, self.explode_factor)
+                metrics.update({f"guide/{k}": v for k, v in out.items()})
+                self.tracker, self.labelled = None, []
+        if guided and self.guide.distil_on == "real":
+            if self.tracker is not None:
+                raise RuntimeError(f"iteration {self.iteration} plans again while the last plan's tracker still collects; "
+                                   "space algo.guide.iterations by more than len(algo.guide.label_noise).")
+            clock = time.perf_counter()
+            plan, tracker = self.clock.timed("guide", plan_through_model, self.model_env, self.guide, policy, self.last_plan)
+            self.last_plan, self.tracker, self.shares_left = (plan.states, plan.actions), tracker, list(self.guide.label_noise)
+            metrics.update({f"guide/{k}": v for k, v in plan_metrics(self.model_env, plan, tracker, self.guide.episodes).items()})
+            metrics["guide/seconds"] = time.perf_counter() - clock
+        elif guided:
             result = self.clock.timed("guide", guide_policy, self.model_env, policy, self.guide, self.last_plan, generator,
                                       self.explode_factor)
             self.last_plan = (result.plan.states, result.plan.actions)
             metrics.update({f"guide/{k}": v for k, v in result.metrics.items()})
+        self._arm_collection()
         replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None
         sampler = visited_state_sampler(
             self.model_env, policy, s.barrier_batch_size, s.state_space_share, s.imagined_episodes,
@@ -344,7 +383,7 @@ class SoftBarrierStepper(OptimizationStepper):
                 self.model_env, policy, s.policy_batch_size, s.policy_initial_share, s.imagined_episodes,
                 replay_states=replayed, replay_share=s.policy_replay_share, uniform_from="initial",
             )
-        if not guided or self.guide.policy_phase:
+        if not (guided or tracking) or self.guide.policy_phase:
             policy_out = self.clock.timed(
                 "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip,
                 self.explode_factor, starts, self.value_loss, self.value_optimizer,
@@ -352,6 +391,17 @@ class SoftBarrierStepper(OptimizationStepper):
             metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
         self.iteration += 1
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
+
+    def _arm_collection(self) -> None:
+        """Arm the collection policy with the tracker and its next perturbation for the next batch, or disarm it."""
+        if self.collection is None:
+            return
+        if self.tracker is None:
+            self.collection.disarm()
+            return
+        half = (self.model_env.action_high - self.model_env.action_low) / 2
+        self.armed_share = float(self.shares_left.pop(0))
+        self.collection.arm(self.tracker, self.armed_share * half.cpu())
 
     _STATEFUL = (
         "model_loss", "barrier_loss", "policy_loss", "model_optimizer", "model_scheduler", "barrier_optimizer", "policy_optimizer",
@@ -362,6 +412,10 @@ class SoftBarrierStepper(OptimizationStepper):
         state = {name: getattr(self, name).state_dict() for name in self._STATEFUL if getattr(self, name) is not None}
         if self.last_plan is not None:
             state["guide_plan"] = {"states": self.last_plan[0], "actions": self.last_plan[1]}
+        if self.tracker is not None:  # a tracker between batches: its buffers, the perturbations to come, the labels so far
+            labelled = [torch.cat(parts) for parts in zip(*self.labelled)] if self.labelled else []
+            state["guide_tracking"] = {"tracker": self.tracker.state_dict(), "shares_left": [self.armed_share, *self.shares_left],
+                                       "labelled": labelled}
         return dict(state, iteration=self.iteration, sizes=asdict(self.sizes))
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -373,6 +427,16 @@ class SoftBarrierStepper(OptimizationStepper):
         self.iteration = int(state_dict["iteration"])
         plan = state_dict.get("guide_plan")
         self.last_plan = None if plan is None else (plan["states"], plan["actions"])
+        tracking = state_dict.get("guide_tracking")
+        self.tracker, self.shares_left, self.labelled = None, [], []
+        if tracking is not None:
+            if self.collection is None:
+                raise ValueError("the checkpoint was written while a tracker collected real batches (algo.guide.distil_on=real); "
+                                 "resume with the configuration it was written with.")
+            self.tracker = TrajectoryTracker.from_buffers(tracking["tracker"])
+            self.shares_left = list(tracking["shares_left"])
+            self.labelled = [tuple(tracking["labelled"])] if tracking["labelled"] else []
+        self._arm_collection()
         for name in self._STATEFUL:
             if getattr(self, name) is not None:
                 getattr(self, name).load_state_dict(state_dict[name])

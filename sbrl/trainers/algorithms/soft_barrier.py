@@ -25,7 +25,7 @@ from sbrl.trainers.barrier_phase import LR_SCHEDULES, imagined_states
 from sbrl.trainers.accounting import PhaseClock
 from sbrl.trainers.checkpointing import load_checkpoint
 from sbrl.trainers.common import SeedStream, derived_seed
-from sbrl.trainers.guide_phase import GuideConfig
+from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy
 from sbrl.trainers.replay import AccumulatingReplay
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
 from sbrl.trainers.trainer_state import last_logged, log_history
@@ -34,6 +34,23 @@ from sbrl.trainers.trainer_state import last_logged, log_history
 def loss_kwargs(node: DictConfig) -> dict:
     """A loss config node's keyword arguments (its ``_target_`` and ``_partial_`` left out)."""
     return {k: v for k, v in OmegaConf.to_container(node, resolve=True).items() if not k.startswith("_")}
+
+
+def check_real_distillation(guide: GuideConfig, iterations: int) -> None:
+    """With ``distil_on="real"`` each plan's tracker collects the next ``len(label_noise)`` batches: they must fit in the run and not overlap."""
+    n, planned = len(guide.label_noise), sorted(guide.iterations)
+    for first, second in zip(planned, planned[1:]):
+        if second <= first + n:
+            raise ValueError(
+                f"algo.guide.iterations={planned}: with algo.guide.distil_on=real the plan of iteration {first} is tracked on the next "
+                f"{n} real batches (one per algo.guide.label_noise share), so the next plan can come at iteration {first + n + 1} at the earliest."
+            )
+    if planned[-1] + n >= iterations:
+        raise ValueError(
+            f"algo.guide.iterations={planned} with algo.guide.distil_on=real: the plan of iteration {planned[-1]} is tracked on "
+            f"{n} more real batches and distilled at iteration {planned[-1] + n}, beyond env.iterations={iterations}; "
+            f"raise env.iterations to at least {planned[-1] + n + 1} or plan earlier."
+        )
 
 
 def guide_config(algo: DictConfig) -> GuideConfig | None:
@@ -141,7 +158,9 @@ class SoftBarrierAlgorithm:
     def check(cfg: DictConfig) -> None:
         algo = cfg.algo
         sizes = PhaseSizes(**algo.loop)
-        guide_config(algo)
+        guide = guide_config(algo)
+        if guide is not None and guide.distil_on == "real":
+            check_real_distillation(guide, cfg.env.iterations)
         if sizes.policy_bootstrap and not algo.policy.gamma < 1:
             raise ValueError(
                 f"algo.policy.gamma={algo.policy.gamma!r} is invalid with algo.loop.policy_bootstrap=true: expected gamma < 1 "
@@ -228,10 +247,14 @@ class SoftBarrierAlgorithm:
         total_frames = frames_per_batch * cfg.env.iterations
         replay = AccumulatingReplay(total_frames, device=device)
         clock = PhaseClock()
+        guide = guide_config(algo)
+        collection = exploration_policy(policy, real.action_spec, algo.exploration_std)
+        if guide is not None and guide.distil_on == "real":  # the plan's tracker collects some batches in the policy's place
+            collection = GuidedCollectionPolicy(collection)
         stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss,
-                                     guide=guide_config(algo))
+                                     guide=guide, collection=collection if isinstance(collection, GuidedCollectionPolicy) else None)
         collector = make_collector(
-            cfg, real, exploration_policy(policy, real.action_spec, algo.exploration_std),
+            cfg, real, collection,
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
             init_random_frames=max(0, int(algo.init_random_batches) * frames_per_batch - done_frames),
         )
