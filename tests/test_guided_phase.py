@@ -83,9 +83,9 @@ def guided_loop(guide):
     barrier = SoftBarrier.from_spec(real.safety_spec, hidden=8)
     sizes = PhaseSizes(barrier_steps=2, policy_steps=2, policy_batch_size=8, imagined_episodes=4)
 
-    def stepper(collection=None, guide=guide):
+    def stepper(collection=None, guide=guide, iterations=None):
         return SoftBarrierStepper(None, BarrierLoss(barrier, known, policy), SoftBarrierPolicyLoss(policy, barrier, known, horizon=10),
-                                  rb, sizes, seed=0, guide=guide, collection=collection)
+                                  rb, sizes, seed=0, guide=guide, collection=collection, iterations=iterations)
 
     return real, known, policy, stepper
 
@@ -148,7 +148,8 @@ def test_with_real_distillation_the_tracker_collects_the_next_batches_and_the_po
     start = tracked["observation"][:, 0]
     assert torch.allclose(tracked["action"][:, 0], loop.tracker.act(0, start))  # the first share is 0: the tracker itself
     second = loop.step(None, tracked)
-    assert not any(k.startswith(("policy/", "guide/")) for k in second.keys()) and loop.armed_share == 0.1
+    assert not any(k.startswith("policy/") for k in second.keys()) and loop.armed_share == 0.1
+    assert {k for k in second.keys() if k.startswith("guide/")} == {"guide/tracked_unsafe_share", "guide/replans"}
     saved = loop.state_dict()
     third = loop.step(None, batch(collection))
     assert third["guide/labelled_states"] == 2 * 8 * real.horizon and not collection.armed
@@ -162,3 +163,33 @@ def test_with_real_distillation_the_tracker_collects_the_next_batches_and_the_po
     assert torch.equal(resumed.labelled[0][0], tracked["observation"].transpose(0, 1).reshape(-1, 2))  # recorded step by step
     with pytest.raises(ValueError, match="exactly when"):
         stepper(None)
+
+
+def test_a_tracked_batch_above_the_unsafe_share_replans_and_the_last_iteration_distils_what_was_collected():
+    guide = GuideConfig(**dict(SMALL, iterations=[0], distil_on="real", replans=2, replan_above=0.25))
+    real, known, policy, stepper = guided_loop(guide)
+    collection = GuidedCollectionPolicy(policy)
+    loop = stepper(collection, iterations=4)
+
+    def batch(unsafe_envs):  # the tracker's real batch, its first unsafe_envs episodes marked as entering Su
+        out = real.rollout(real.horizon, collection, break_when_any_done=False)
+        out["next", "cost"][:unsafe_envs, -1] = 1.0
+        return out
+
+    loop.step(None, None)
+    kept = loop.step(None, batch(2))  # 2 of 8 unsafe: at the threshold, the plan stands
+    assert kept["guide/tracked_unsafe_share"] == 0.25 and kept["guide/replans"] == 0 and "guide/tracker_safe_rate" not in kept.keys()
+    assert len(loop.labelled) == 1 and loop.armed_share == 0.1
+    replanned = loop.step(None, batch(3))  # 3 of 8: its labels are dropped and the model plans again
+    assert replanned["guide/replans"] == 1 and "guide/tracker_safe_rate" in replanned.keys() and "guide/fit_mse" not in replanned.keys()
+    assert loop.labelled == [] and loop.armed_share == 0.0 and loop.shares_left == [0.1] and collection.armed
+    assert loop.state_dict()["guide_replans"] == 1
+    last = loop.step(None, batch(8))  # the run's last iteration: no batch left for a new plan, so the new plan's one batch is distilled
+    assert last["guide/replans"] == 1 and last["guide/labelled_states"] == 8 * real.horizon and not collection.armed
+    resumed = stepper(GuidedCollectionPolicy(policy), iterations=4)
+    resumed.load_state_dict(loop.state_dict())
+    assert resumed.replans_done == 1
+    with pytest.raises(ValueError, match="replans=1 needs"):
+        GuideConfig(replans=1)
+    with pytest.raises(ValueError, match="replan_above"):
+        GuideConfig(distil_on="real", replan_above=1.0)

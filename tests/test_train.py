@@ -264,6 +264,9 @@ def test_real_distillation_schedules_are_checked_against_the_run():
         check_real_distillation(GuideConfig(iterations=[0, 2], **two), iterations=6)
     with pytest.raises(ValueError, match="raise env.iterations to at least 6"):
         check_real_distillation(GuideConfig(iterations=[0, 3], **two), iterations=5)
+    with pytest.raises(ValueError, match="up to algo.guide.replans=1 more, so the next plan can come at iteration 4"):
+        check_real_distillation(GuideConfig(iterations=[0, 3], replans=1, **two), iterations=6)
+    check_real_distillation(GuideConfig(iterations=[0, 4], replans=1, **two), iterations=7)  # a replan of the last plan only shortens it
 
 
 def test_with_real_distillation_the_collector_runs_the_tracker_and_the_policy_is_fitted_to_it(tmp_path):

@@ -8,6 +8,20 @@ from tensordict import TensorDictBase
 from torchrl.trainers import TrainerHookBase
 
 
+def unsafe_episodes(batch: TensorDictBase):
+    """Which episodes of a batch of whole episodes (shape ``(envs, T)``, or one episode ``(T,)``) entered Su: a cost above 0 at any step.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> cost = torch.zeros(3, 5, 1); cost[2, 4] = 1.0
+        >>> unsafe_episodes(TensorDict({("next", "cost"): cost}, [3, 5]))
+        tensor([False, False,  True])
+    """
+    cost = batch.get(("next", "cost"))
+    return cost.reshape(*batch.shape[:-1], -1).amax(-1) > 0 if batch.ndim > 1 else cost.amax() > 0
+
+
 class TrainingSafetyHook(TrainerHookBase):
     """Count the collected real episodes that entered Su: the safety of the run while it learns.
 
@@ -30,8 +44,7 @@ class TrainingSafetyHook(TrainerHookBase):
         self.history: list[dict] = []
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        cost = batch.get(("next", "cost"))
-        unsafe = cost.reshape(*batch.shape[:-1], -1).amax(-1) > 0 if batch.ndim > 1 else cost.amax() > 0
+        unsafe = unsafe_episodes(batch)
         steps = (self.history[-1]["real_env_steps"] if self.history else 0) + batch.numel()
         self.history.append({"real_env_steps": int(steps), "episodes": int(unsafe.numel()), "unsafe_episodes": int(unsafe.sum())})
         return batch

@@ -81,6 +81,12 @@ class GuideConfig:
             works on the real system where the policy distilled in that model's imagination does
             not: on cartpole, after one batch of random forces, the tracker was 100% safe and
             balanced on real runs, the policy distilled in imagination 41% safe (README).
+        replans, replan_above: with ``distil_on="real"``, a tracked batch with more than
+            ``replan_above`` of its episodes unsafe drops the labels of its plan and plans again,
+            at that iteration, through the model just refitted on it (the tracker's own runs), at
+            most ``replans`` times in the run (0, the default: never); the label schedule then
+            starts again, and the run's last iteration fits the policy to the labels collected so
+            far if the schedule has not ended.
     """
 
     iterations: list = field(default_factory=list)
@@ -102,6 +108,8 @@ class GuideConfig:
     fit_lr: float = 1e-3
     policy_phase: bool = False
     distil_on: str = "imagined"
+    replans: int = 0
+    replan_above: float = 0.1
 
     def __post_init__(self):
         if self.distil_on not in DISTIL_ON:
@@ -122,6 +130,13 @@ class GuideConfig:
             raise ValueError(f"algo.guide.push_share={self.push_share!r} is invalid: expected a share of the action half-range in [0, 1].")
         if self.bounded_states is not None and not all(isinstance(i, int) and i >= 0 for i in self.bounded_states):
             raise ValueError(f"algo.guide.bounded_states={list(self.bounded_states)!r} is invalid: expected state indices >= 0, or null (all).")
+        if not (isinstance(self.replans, int) and self.replans >= 0):
+            raise ValueError(f"algo.guide.replans={self.replans!r} is invalid: expected an integer >= 0 (0: never replan).")
+        if self.replans and self.distil_on != "real":
+            raise ValueError(f"algo.guide.replans={self.replans} needs algo.guide.distil_on=real (a plan is judged by its tracker's real batches); "
+                             "set replans=0 or distil_on=real.")
+        if not (isinstance(self.replan_above, (int, float)) and 0 <= self.replan_above < 1):
+            raise ValueError(f"algo.guide.replan_above={self.replan_above!r} is invalid: expected a share of a batch's episodes in [0, 1).")
         for name in ("maxiter", "push_steps", "episodes", "fit_steps", "fit_batch_size"):
             check_positive_int(f"algo.guide.{name}", getattr(self, name))
         check_positive_float("algo.guide.fit_lr", self.fit_lr)

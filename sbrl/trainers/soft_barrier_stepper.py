@@ -18,7 +18,7 @@ from sbrl.objectives.common import policy_action
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss
 from sbrl.objectives.value_loss import ImaginedValueLoss
-from sbrl.trainers.accounting import PhaseClock
+from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, distil_policy, guide_policy, plan_metrics, plan_through_model
@@ -187,6 +187,9 @@ class SoftBarrierStepper(OptimizationStepper):
         guide (GuideConfig, optional): the guided phase's iterations and settings (default: none).
         collection (GuidedCollectionPolicy, optional): the real collector's policy, needed exactly
             when ``guide.distil_on == "real"``.
+        iterations (int, optional): the run's length (``env.iterations``); at its last iteration a
+            tracker still collecting (after a replan, ``guide.replans``) is distilled on the labels
+            it has collected.
 
     Example:
         >>> from torchrl.data import LazyTensorStorage
@@ -218,6 +221,7 @@ class SoftBarrierStepper(OptimizationStepper):
         value_loss: ImaginedValueLoss | None = None,
         guide: GuideConfig | None = None,
         collection: GuidedCollectionPolicy | None = None,
+        iterations: int | None = None,
     ):
         for name, value, cls in (
             ("model_loss", model_loss, (SDEModelLoss, type(None))),
@@ -264,6 +268,10 @@ class SoftBarrierStepper(OptimizationStepper):
         self.shares_left = []  # its perturbations (shares of the action half-range) for the batches still to come
         self.labelled = []  # the (states, labels) of its batches collected so far
         self.armed_share = None  # the perturbation of the batch it collects next
+        self.replans_done = 0  # plans dropped because their tracker's batch was unsafe (guide.replans)
+        if iterations is not None:
+            check_positive_int("iterations", iterations)
+        self.iterations = iterations
 
     def _reseed(self) -> None:
         k = self.iteration
@@ -343,14 +351,25 @@ class SoftBarrierStepper(OptimizationStepper):
         guided = self.guide is not None and self.iteration in self.guide.iterations
         generator = torch.Generator().manual_seed(derived_seed(self.seed, self.iteration, SeedStream.GUIDE))
         tracking = self.tracker is not None  # the batch just collected was the tracker's
+        replan = False
         if tracking:
-            self.labelled.append(self.collection.take())
-            if not self.shares_left:
+            labelled = self.collection.take()
+            unsafe = float(unsafe_episodes(sub_batch).float().mean()) if sub_batch is not None else 0.0
+            metrics["guide/tracked_unsafe_share"] = unsafe
+            last = self.iterations is not None and self.iteration == self.iterations - 1  # no batch left for a new plan
+            replan = unsafe > self.guide.replan_above and self.replans_done < self.guide.replans and not last
+            if replan:  # the plan fails on the real system: drop its labels, plan again through the model refitted on its runs
+                self.tracker, self.labelled, self.shares_left = None, [], []
+                self.replans_done += 1
+            else:
+                self.labelled.append(labelled)
+            if self.labelled and (not self.shares_left or last):
                 states, labels = (torch.cat(parts).to(self.model_env.device) for parts in zip(*self.labelled))
                 out = self.clock.timed("guide", distil_policy, self.model_env, policy, states, labels, self.guide, generator, self.explode_factor)
                 metrics.update({f"guide/{k}": v for k, v in out.items()})
-                self.tracker, self.labelled = None, []
-        if guided and self.guide.distil_on == "real":
+                self.tracker, self.labelled, self.shares_left = None, [], []
+            metrics["guide/replans"] = self.replans_done
+        if (guided or replan) and self.guide.distil_on == "real":
             if self.tracker is not None:
                 raise RuntimeError(f"iteration {self.iteration} plans again while the last plan's tracker still collects; "
                                    "space algo.guide.iterations by more than len(algo.guide.label_noise).")
@@ -416,6 +435,8 @@ class SoftBarrierStepper(OptimizationStepper):
             labelled = [torch.cat(parts) for parts in zip(*self.labelled)] if self.labelled else []
             state["guide_tracking"] = {"tracker": self.tracker.state_dict(), "shares_left": [self.armed_share, *self.shares_left],
                                        "labelled": labelled}
+        if self.replans_done:
+            state["guide_replans"] = self.replans_done
         return dict(state, iteration=self.iteration, sizes=asdict(self.sizes))
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -429,6 +450,7 @@ class SoftBarrierStepper(OptimizationStepper):
         self.last_plan = None if plan is None else (plan["states"], plan["actions"])
         tracking = state_dict.get("guide_tracking")
         self.tracker, self.shares_left, self.labelled = None, [], []
+        self.replans_done = int(state_dict.get("guide_replans", 0))
         if tracking is not None:
             if self.collection is None:
                 raise ValueError("the checkpoint was written while a tracker collected real batches (algo.guide.distil_on=real); "

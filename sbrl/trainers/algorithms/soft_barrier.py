@@ -37,13 +37,17 @@ def loss_kwargs(node: DictConfig) -> dict:
 
 
 def check_real_distillation(guide: GuideConfig, iterations: int) -> None:
-    """With ``distil_on="real"`` each plan's tracker collects the next ``len(label_noise)`` batches: they must fit in the run and not overlap."""
+    """With ``distil_on="real"`` each plan's tracker collects the next ``len(label_noise)`` batches (and one more per replan): they must fit in the run and not overlap.
+
+    A replan of the last plan shortens its schedule instead: the run's last iteration distils what it has collected.
+    """
     n, planned = len(guide.label_noise), sorted(guide.iterations)
     for first, second in zip(planned, planned[1:]):
-        if second <= first + n:
+        if second <= first + n + guide.replans:
             raise ValueError(
                 f"algo.guide.iterations={planned}: with algo.guide.distil_on=real the plan of iteration {first} is tracked on the next "
-                f"{n} real batches (one per algo.guide.label_noise share), so the next plan can come at iteration {first + n + 1} at the earliest."
+                f"{n} real batches (one per algo.guide.label_noise share) and up to algo.guide.replans={guide.replans} more, "
+                f"so the next plan can come at iteration {first + n + guide.replans + 1} at the earliest."
             )
     if planned[-1] + n >= iterations:
         raise ValueError(
@@ -252,7 +256,8 @@ class SoftBarrierAlgorithm:
         if guide is not None and guide.distil_on == "real":  # the plan's tracker collects some batches in the policy's place
             collection = GuidedCollectionPolicy(collection)
         stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss,
-                                     guide=guide, collection=collection if isinstance(collection, GuidedCollectionPolicy) else None)
+                                     guide=guide, collection=collection if isinstance(collection, GuidedCollectionPolicy) else None,
+                                     iterations=cfg.env.iterations)
         collector = make_collector(
             cfg, real, collection,
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
