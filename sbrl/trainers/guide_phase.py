@@ -18,7 +18,7 @@ from sbrl.envs.sde_model_env import SDEModelEnv
 from sbrl.trainers.common import DivergenceGuard, guarded_step
 
 GUESSES = ("zero", "push", "policy", "previous")
-DISTIL_ON = ("imagined", "real")
+DISTIL_ON = ("imagined", "real", "both")
 
 
 @dataclass
@@ -81,12 +81,18 @@ class GuideConfig:
             works on the real system where the policy distilled in that model's imagination does
             not: on cartpole, after one batch of random forces, the tracker was 100% safe and
             balanced on real runs, the policy distilled in imagination 41% safe (README).
-        replans, replan_above: with ``distil_on="real"``, a tracked batch with more than
+            ``"both"``: as ``"real"``, and at the fit the same tracker also labels ``episodes``
+            imagined runs per share through the model as refitted by then, on the tracker's
+            own real runs (the labels of both are fitted together).
+        replans, replan_above: with ``distil_on="real"`` or ``"both"``, a tracked batch with more than
             ``replan_above`` of its episodes unsafe drops the labels of its plan and plans again,
             at that iteration, through the model just refitted on it (the tracker's own runs), at
             most ``replans`` times in the run (0, the default: never); the label schedule then
             starts again, and the run's last iteration fits the policy to the labels collected so
             far if the schedule has not ended.
+        retrack: with ``distil_on="real"`` or ``"both"``, the tracker's gains are solved again at
+            each iteration it collects, along the same plan, through the model just refitted on
+            its runs (``False``: the gains of the model it was planned through).
     """
 
     iterations: list = field(default_factory=list)
@@ -110,6 +116,7 @@ class GuideConfig:
     distil_on: str = "imagined"
     replans: int = 0
     replan_above: float = 0.1
+    retrack: bool = False
 
     def __post_init__(self):
         if self.distil_on not in DISTIL_ON:
@@ -132,14 +139,19 @@ class GuideConfig:
             raise ValueError(f"algo.guide.bounded_states={list(self.bounded_states)!r} is invalid: expected state indices >= 0, or null (all).")
         if not (isinstance(self.replans, int) and self.replans >= 0):
             raise ValueError(f"algo.guide.replans={self.replans!r} is invalid: expected an integer >= 0 (0: never replan).")
-        if self.replans and self.distil_on != "real":
-            raise ValueError(f"algo.guide.replans={self.replans} needs algo.guide.distil_on=real (a plan is judged by its tracker's real batches); "
-                             "set replans=0 or distil_on=real.")
+        if self.replans and not self.tracks_real:
+            raise ValueError(f"algo.guide.replans={self.replans} needs algo.guide.distil_on=real or both (a plan is judged by its tracker's "
+                             "real batches); set replans=0 or distil_on=real.")
         if not (isinstance(self.replan_above, (int, float)) and 0 <= self.replan_above < 1):
             raise ValueError(f"algo.guide.replan_above={self.replan_above!r} is invalid: expected a share of a batch's episodes in [0, 1).")
         for name in ("maxiter", "push_steps", "episodes", "fit_steps", "fit_batch_size"):
             check_positive_int(f"algo.guide.{name}", getattr(self, name))
         check_positive_float("algo.guide.fit_lr", self.fit_lr)
+
+    @property
+    def tracks_real(self) -> bool:
+        """Whether the plan's tracker collects real batches (``distil_on`` ``"real"`` or ``"both"``)."""
+        return self.distil_on != "imagined"
 
 
 class _PerturbedTracker(nn.Module):
@@ -213,6 +225,45 @@ def planner_reward(spec, smoothing: float):
     return reward
 
 
+def _cpu_step(model_env: SDEModelEnv):
+    """The model's noise-free step for the planner and the tracker, which work in float64 on the CPU (the model's float64 copy lives where the model does)."""
+    step = noise_free_step(model_env)
+    if model_env.device == torch.device("cpu"):
+        return step
+    return lambda s, a: step(s.to(model_env.device), a.to(model_env.device)).cpu()
+
+
+def _tracker_weights(model_env: SDEModelEnv, config: GuideConfig) -> tuple[list, list]:
+    """The tracker's Q and R diagonals: ``config``'s, or 1 / half-width^2 of S's box and of the action range."""
+    spec = model_env.safety_spec
+    box_low, box_high = (v.double().cpu() for v in spec.state_box())
+    half_s, half_a = (box_high - box_low) / 2, (model_env.action_high - model_env.action_low).double().cpu() / 2
+    q = [1.0 / float(h) ** 2 for h in half_s] if config.state_weights is None else list(config.state_weights)
+    r = [1.0 / float(h) ** 2 for h in half_a] if config.action_weights is None else list(config.action_weights)
+    if len(q) != spec.state_dim or len(r) != half_a.numel():
+        raise ValueError(
+            f"algo.guide.state_weights={q} and action_weights={r} must have {spec.state_dim} and {half_a.numel()} entries "
+            "(one per state and action coordinate), or be null."
+        )
+    return q, r
+
+
+def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor, actions: torch.Tensor) -> TrajectoryTracker:
+    """The time-varying LQR tracker of the plan ``(states (T + 1, d), actions (T, m))`` on the model's noise-free step as it is now.
+
+    Example:
+        >>> from sbrl.envs import KnownModelEnv, make
+        >>> known = KnownModelEnv.from_env(make("sde2d"), batch_size=None, seed=0)
+        >>> config = GuideConfig(clearance=0.3, maxiter=20)
+        >>> plan, tracker = plan_through_model(known, config)
+        >>> again = track_plan(known, config, plan.states, plan.actions)
+        >>> bool(torch.allclose(again.gains, tracker.gains))
+        True
+    """
+    low, high = model_env.action_low.double().cpu(), model_env.action_high.double().cpu()
+    return TrajectoryTracker(_cpu_step(model_env), states, actions, *_tracker_weights(model_env, config), low, high)
+
+
 def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None, previous: tuple | None = None):
     """The guided phase's plan and tracker: :func:`~sbrl.control.trajectory.plan_trajectory` on the model's noise-free step.
 
@@ -222,11 +273,7 @@ def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None,
     :class:`~sbrl.control.trajectory.TrajectoryTracker` on the same step (its plan in float32, on the CPU).
     """
     spec = model_env.safety_spec
-    step = noise_free_step(model_env)
-    # the planner works in float64 on the CPU; the model's float64 copy lives where the model does
-    if model_env.device != torch.device("cpu"):
-        device_step = step
-        step = lambda s, a: device_step(s.to(model_env.device), a.to(model_env.device)).cpu()  # noqa: E731
+    step = _cpu_step(model_env)
     low_0, high_0 = spec.initial_set.sampling_box()
     start = ((low_0 + high_0) / 2).double().cpu()
     low, high = model_env.action_low.double().cpu(), model_env.action_high.double().cpu()
@@ -238,14 +285,7 @@ def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None,
     free[list(range(spec.state_dim)) if config.bounded_states is None else list(config.bounded_states)] = False
     inf = torch.tensor(float("inf"), dtype=torch.float64)
     state_low, state_high = box_low.where(~free, -inf), box_high.where(~free, inf)
-    half_s, half_a = (box_high - box_low) / 2, (high - low) / 2
-    q = [1.0 / float(h) ** 2 for h in half_s] if config.state_weights is None else list(config.state_weights)
-    r = [1.0 / float(h) ** 2 for h in half_a] if config.action_weights is None else list(config.action_weights)
-    if len(q) != spec.state_dim or len(r) != low.numel():
-        raise ValueError(
-            f"algo.guide.state_weights={q} and action_weights={r} must have {spec.state_dim} and {low.numel()} entries "
-            "(one per state and action coordinate), or be null."
-        )
+    q, r = _tracker_weights(model_env, config)
     spec64 = copy.deepcopy(spec).cpu().double()
     reward, plan = planner_reward(spec64, config.smoothing), None
     guess = _guess(model_env, step, start, policy, config, previous, spec64.unsafe_margin)
@@ -259,8 +299,7 @@ def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None,
         guess = (plan.states, plan.actions)
     with torch.no_grad():  # the plan's own return under the true reward
         plan.total_reward = float(spec64.reward(plan.states[:-1], plan.actions).sum())
-    tracker = TrajectoryTracker(step, plan.states, plan.actions, q, r, low, high)
-    return plan, tracker
+    return plan, TrajectoryTracker(step, plan.states, plan.actions, q, r, low, high)
 
 
 def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: tuple | None = None,
@@ -305,7 +344,28 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
     clock = time.perf_counter()
     spec, T, device = model_env.safety_spec, model_env.horizon, model_env.device
     plan, tracker = plan_through_model(model_env, config, policy, previous)
-    tracker = tracker.to(device)
+    states, labels, tracker_safe = imagined_labels(model_env, tracker, config, generator)
+    metrics = {
+        "plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
+        "plan_iterations": plan.iterations, "tracker_safe_rate": tracker_safe,
+    }
+    metrics.update(distil_policy(model_env, policy, states, labels, config, generator, explode_factor))
+    metrics["seconds"] = time.perf_counter() - clock
+    return GuideResult(plan, tracker, metrics)
+
+
+def imagined_labels(model_env: SDEModelEnv, tracker: TrajectoryTracker, config: GuideConfig,
+                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """DART in imagination: ``(states, labels, tracker_safe_rate)`` of ``tracker`` on ``config.episodes`` imagined runs per label-noise share.
+
+    For each ``sigma`` of ``config.label_noise`` (a share of the action half-range) the tracker
+    drives the runs from S0 through ``model_env`` (its noise where ``config.model_noise``), its
+    actions perturbed by N(0, (sigma * half-range)^2); every visited state is labelled with the
+    tracker's unperturbed action at that step. ``tracker_safe_rate`` is the imagined safe share of
+    the unperturbed runs (NaN without a share of 0).
+    """
+    spec, T = model_env.safety_spec, model_env.horizon
+    tracker = tracker.to(model_env.device)
     half = (model_env.action_high - model_env.action_low) / 2
     states, labels, tracker_safe = [], [], []
     noise, model_env.process_noise = model_env.process_noise, model_env.process_noise and config.model_noise
@@ -320,13 +380,7 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
                     tracker_safe.append(_safe_share(traj))
     finally:
         model_env.process_noise = noise
-    metrics = {
-        "plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
-        "plan_iterations": plan.iterations, "tracker_safe_rate": tracker_safe[0] if tracker_safe else float("nan"),
-    }
-    metrics.update(distil_policy(model_env, policy, torch.cat(states), torch.cat(labels), config, generator, explode_factor))
-    metrics["seconds"] = time.perf_counter() - clock
-    return GuideResult(plan, tracker, metrics)
+    return torch.cat(states), torch.cat(labels), tracker_safe[0] if tracker_safe else float("nan")
 
 
 def _safe_share(traj) -> float:
@@ -387,7 +441,7 @@ class GuidedCollectionPolicy(TensorDictModuleBase):
     by N(0, sigma^2) per coordinate (torch's global generator, which the collector reseeds per
     batch) and clipped to the tracker's bounds, and it records every (observation, unperturbed
     action) pair; :meth:`take` returns and clears them. Disarmed, it is ``policy``. The guided phase
-    with ``algo.guide.distil_on="real"`` arms it for the batches after a plan.
+    with ``algo.guide.distil_on="real"`` (or ``"both"``) arms it for the batches after a plan.
 
     Args:
         policy: the collector's policy otherwise (a TensorDict module writing ``"action"``).

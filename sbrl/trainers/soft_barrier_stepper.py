@@ -21,7 +21,9 @@ from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
-from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, distil_policy, guide_policy, plan_metrics, plan_through_model
+from sbrl.trainers.guide_phase import (
+    GuideConfig, GuidedCollectionPolicy, distil_policy, guide_policy, imagined_labels, plan_metrics, plan_through_model, track_plan,
+)
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
 
@@ -158,7 +160,7 @@ class SoftBarrierStepper(OptimizationStepper):
     2. with a ``guide`` whose ``iterations`` hold this one, first replaces the policy by the
        guided phase (:func:`~sbrl.trainers.guide_phase.guide_policy`: a plan through the model,
        tracked and distilled in imagination), and skips step 3 unless ``guide.policy_phase``;
-       with ``guide.distil_on="real"`` it plans and tracks only, arms ``collection`` (the real
+       with ``guide.distil_on="real"`` (or ``"both"``) it plans and tracks only, arms ``collection`` (the real
        collector's :class:`~sbrl.trainers.guide_phase.GuidedCollectionPolicy`) with the tracker
        for the next ``len(guide.label_noise)`` batches, one perturbation each, and after the
        last of them fits the policy to the tracker's actions at their states (step 3 rests from
@@ -186,7 +188,7 @@ class SoftBarrierStepper(OptimizationStepper):
         value_loss (ImaginedValueLoss, optional): the value's loss, exactly when ``sizes.policy_bootstrap``.
         guide (GuideConfig, optional): the guided phase's iterations and settings (default: none).
         collection (GuidedCollectionPolicy, optional): the real collector's policy, needed exactly
-            when ``guide.distil_on == "real"``.
+            when ``guide.distil_on`` is ``"real"`` or ``"both"``.
         iterations (int, optional): the run's length (``env.iterations``); at its last iteration a
             tracker still collecting (after a replan, ``guide.replans``) is distilled on the labels
             it has collected.
@@ -256,10 +258,10 @@ class SoftBarrierStepper(OptimizationStepper):
         if guide is not None and not isinstance(guide, GuideConfig):
             raise TypeError(f"guide must be a GuideConfig or None, got {type(guide).__name__}.")
         self.guide = guide
-        real = guide is not None and guide.distil_on == "real"
+        real = guide is not None and guide.tracks_real
         if real != (collection is not None) or not isinstance(collection, (GuidedCollectionPolicy, type(None))):
             raise ValueError(
-                "a GuidedCollectionPolicy collection is needed exactly when guide.distil_on='real' (the tracker collects the real batches); "
+                "a GuidedCollectionPolicy collection is needed exactly when guide.distil_on is 'real' or 'both' (the tracker collects the real batches); "
                 f"got distil_on={None if guide is None else guide.distil_on!r} and collection={type(collection).__name__}."
             )
         self.collection = collection
@@ -363,13 +365,20 @@ class SoftBarrierStepper(OptimizationStepper):
                 self.replans_done += 1
             else:
                 self.labelled.append(labelled)
+                if self.guide.retrack:  # the same plan, its gains through the model just refitted on the tracker's runs
+                    self.tracker = self.clock.timed("guide", track_plan, self.model_env, self.guide, *self.last_plan)
             if self.labelled and (not self.shares_left or last):
                 states, labels = (torch.cat(parts).to(self.model_env.device) for parts in zip(*self.labelled))
+                metrics["guide/real_labelled_states"] = states.shape[0]
+                if self.guide.distil_on == "both":  # the same tracker on imagined runs through the model refitted on its real ones
+                    more, more_labels, metrics["guide/tracker_imagined_safe_rate"] = self.clock.timed(
+                        "guide", imagined_labels, self.model_env, self.tracker, self.guide, generator)
+                    states, labels = torch.cat([states, more]), torch.cat([labels, more_labels])
                 out = self.clock.timed("guide", distil_policy, self.model_env, policy, states, labels, self.guide, generator, self.explode_factor)
                 metrics.update({f"guide/{k}": v for k, v in out.items()})
                 self.tracker, self.labelled, self.shares_left = None, [], []
             metrics["guide/replans"] = self.replans_done
-        if (guided or replan) and self.guide.distil_on == "real":
+        if (guided or replan) and self.guide.tracks_real:
             if self.tracker is not None:
                 raise RuntimeError(f"iteration {self.iteration} plans again while the last plan's tracker still collects; "
                                    "space algo.guide.iterations by more than len(algo.guide.label_noise).")

@@ -163,7 +163,7 @@ class SoftBarrierAlgorithm:
         algo = cfg.algo
         sizes = PhaseSizes(**algo.loop)
         guide = guide_config(algo)
-        if guide is not None and guide.distil_on == "real":
+        if guide is not None and guide.tracks_real:
             check_real_distillation(guide, cfg.env.iterations)
         if sizes.policy_bootstrap and not algo.policy.gamma < 1:
             raise ValueError(
@@ -253,7 +253,7 @@ class SoftBarrierAlgorithm:
         clock = PhaseClock()
         guide = guide_config(algo)
         collection = exploration_policy(policy, real.action_spec, algo.exploration_std)
-        if guide is not None and guide.distil_on == "real":  # the plan's tracker collects some batches in the policy's place
+        if guide is not None and guide.tracks_real:  # the plan's tracker collects some batches in the policy's place
             collection = GuidedCollectionPolicy(collection)
         stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss,
                                      guide=guide, collection=collection if isinstance(collection, GuidedCollectionPolicy) else None,
