@@ -205,17 +205,3 @@ def test_distilling_on_both_adds_the_trackers_imagined_runs_through_the_model_to
     assert out["guide/real_labelled_states"] == per_batch and out["guide/labelled_states"] == per_batch + 50 * real.horizon
     assert out["guide/tracker_imagined_safe_rate"] == 1.0 and not collection.armed
 
-
-@pytest.mark.parametrize("retrack", [False, True])
-def test_retracking_solves_the_gains_again_along_the_same_plan_after_each_tracked_batch(retrack):
-    from sbrl.trainers.guide_phase import track_plan
-
-    guide = GuideConfig(**dict(SMALL, iterations=[0], distil_on="real", retrack=retrack))
-    real, known, policy, stepper = guided_loop(guide)
-    collection = GuidedCollectionPolicy(policy)
-    loop = stepper(collection)
-    loop.step(None, None)
-    first = loop.tracker
-    loop.step(None, real.rollout(real.horizon, collection, break_when_any_done=False))
-    assert (loop.tracker is not first) == retrack and collection.tracker is loop.tracker
-    assert torch.allclose(loop.tracker.gains, track_plan(known, guide, *loop.last_plan).gains)

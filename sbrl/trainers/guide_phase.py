@@ -90,9 +90,6 @@ class GuideConfig:
             most ``replans`` times in the run (0, the default: never); the label schedule then
             starts again, and the run's last iteration fits the policy to the labels collected so
             far if the schedule has not ended.
-        retrack: with ``distil_on="real"`` or ``"both"``, the tracker's gains are solved again at
-            each iteration it collects, along the same plan, through the model just refitted on
-            its runs (``False``: the gains of the model it was planned through).
     """
 
     iterations: list = field(default_factory=list)
@@ -116,7 +113,6 @@ class GuideConfig:
     distil_on: str = "imagined"
     replans: int = 0
     replan_above: float = 0.1
-    retrack: bool = False
 
     def __post_init__(self):
         if self.distil_on not in DISTIL_ON:
@@ -246,22 +242,6 @@ def _tracker_weights(model_env: SDEModelEnv, config: GuideConfig) -> tuple[list,
             "(one per state and action coordinate), or be null."
         )
     return q, r
-
-
-def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor, actions: torch.Tensor) -> TrajectoryTracker:
-    """The time-varying LQR tracker of the plan ``(states (T + 1, d), actions (T, m))`` on the model's noise-free step as it is now.
-
-    Example:
-        >>> from sbrl.envs import KnownModelEnv, make
-        >>> known = KnownModelEnv.from_env(make("sde2d"), batch_size=None, seed=0)
-        >>> config = GuideConfig(clearance=0.3, maxiter=20)
-        >>> plan, tracker = plan_through_model(known, config)
-        >>> again = track_plan(known, config, plan.states, plan.actions)
-        >>> bool(torch.allclose(again.gains, tracker.gains))
-        True
-    """
-    low, high = model_env.action_low.double().cpu(), model_env.action_high.double().cpu()
-    return TrajectoryTracker(_cpu_step(model_env), states, actions, *_tracker_weights(model_env, config), low, high)
 
 
 def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None, previous: tuple | None = None):

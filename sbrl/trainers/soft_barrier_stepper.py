@@ -22,7 +22,7 @@ from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.guide_phase import (
-    GuideConfig, GuidedCollectionPolicy, distil_policy, guide_policy, imagined_labels, plan_metrics, plan_through_model, track_plan,
+    GuideConfig, GuidedCollectionPolicy, distil_policy, guide_policy, imagined_labels, plan_metrics, plan_through_model,
 )
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
@@ -365,8 +365,6 @@ class SoftBarrierStepper(OptimizationStepper):
                 self.replans_done += 1
             else:
                 self.labelled.append(labelled)
-                if self.guide.retrack:  # the same plan, its gains through the model just refitted on the tracker's runs
-                    self.tracker = self.clock.timed("guide", track_plan, self.model_env, self.guide, *self.last_plan)
             if self.labelled and (not self.shares_left or last):
                 states, labels = (torch.cat(parts).to(self.model_env.device) for parts in zip(*self.labelled))
                 metrics["guide/real_labelled_states"] = states.shape[0]
