@@ -205,3 +205,15 @@ def test_distilling_on_both_adds_the_trackers_imagined_runs_through_the_model_to
     assert out["guide/real_labelled_states"] == per_batch and out["guide/labelled_states"] == per_batch + 50 * real.horizon
     assert out["guide/tracker_imagined_safe_rate"] == 1.0 and not collection.armed
 
+
+
+def test_dagger_rounds_add_the_policys_own_states_where_the_tracker_is_linear_and_fit_again():
+    real, known, policy = sde2d_pieces()
+    config = GuideConfig(**dict(SMALL, dagger_rounds=1, dagger_fit_steps=200))
+    out = guide_policy(known, policy, config, generator=torch.Generator().manual_seed(0)).metrics
+    dart = len(SMALL["label_noise"]) * SMALL["episodes"] * known.horizon
+    assert 0 < out["dagger_kept_share"] <= 1
+    assert out["labelled_states"] == dart + round(out["dagger_kept_share"] * SMALL["episodes"] * known.horizon)
+    assert out["imagined_safe_rate"] > 0.9
+    with pytest.raises(ValueError, match="dagger_rounds"):
+        GuideConfig(dagger_rounds=-1)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import torch
@@ -70,6 +70,15 @@ class GuideConfig:
             with 0.05 the latter gave -52.5 in the first solve and -62.4 after the second (the
             plans' true reward).
         fit_steps, fit_batch_size, fit_lr: the behaviour-cloning fit (Adam, the rate annealed to 0).
+        dagger_rounds, dagger_fit_steps, dagger_fit_lr: after the fit, rounds of DAgger in the
+            model's imagination: the fitted policy's own ``episodes`` runs from S0, each state
+            labelled by the tracker at its step where the tracker is in its linear regime (its
+            force before the clip within the bounds; further out its clipped force is no
+            expert's), added to the labels, and the policy fitted again from where it is
+            (``dagger_fit_steps`` steps from ``dagger_fit_lr``). A state-only policy imitates a
+            time-varying tracker least well on the states it reaches itself: on cartpole (the
+            learned model, the tracker's real and imagined labels) one round raised the balanced
+            share from 84% to 98.6% at 99.8% safe (README). 0 (the default): none.
         policy_phase: a guided iteration also runs the loop's policy phase after it.
         distil_on: where the tracker's labelled states come from. ``"imagined"`` (the default):
             imagined runs through the model, as above, in the guided iteration itself.
@@ -109,6 +118,9 @@ class GuideConfig:
     fit_steps: int = 12_000
     fit_batch_size: int = 4096
     fit_lr: float = 1e-3
+    dagger_rounds: int = 0
+    dagger_fit_steps: int = 3000
+    dagger_fit_lr: float = 3e-4
     policy_phase: bool = False
     distil_on: str = "imagined"
     replans: int = 0
@@ -140,9 +152,12 @@ class GuideConfig:
                              "real batches); set replans=0 or distil_on=real.")
         if not (isinstance(self.replan_above, (int, float)) and 0 <= self.replan_above < 1):
             raise ValueError(f"algo.guide.replan_above={self.replan_above!r} is invalid: expected a share of a batch's episodes in [0, 1).")
-        for name in ("maxiter", "push_steps", "episodes", "fit_steps", "fit_batch_size"):
+        for name in ("maxiter", "push_steps", "episodes", "fit_steps", "fit_batch_size", "dagger_fit_steps"):
             check_positive_int(f"algo.guide.{name}", getattr(self, name))
         check_positive_float("algo.guide.fit_lr", self.fit_lr)
+        check_positive_float("algo.guide.dagger_fit_lr", self.dagger_fit_lr)
+        if not (isinstance(self.dagger_rounds, int) and self.dagger_rounds >= 0):
+            raise ValueError(f"algo.guide.dagger_rounds={self.dagger_rounds!r} is invalid: expected an integer >= 0 (0: none).")
 
     @property
     def tracks_real(self) -> bool:
@@ -329,7 +344,7 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
         "plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
         "plan_iterations": plan.iterations, "tracker_safe_rate": tracker_safe,
     }
-    metrics.update(distil_policy(model_env, policy, states, labels, config, generator, explode_factor))
+    metrics.update(imitate_tracker(model_env, policy, tracker, states, labels, config, generator, explode_factor))
     metrics["seconds"] = time.perf_counter() - clock
     return GuideResult(plan, tracker, metrics)
 
@@ -412,6 +427,38 @@ def distil_policy(model_env: SDEModelEnv, policy, states: torch.Tensor, labels: 
         traj = model_env.imagine(policy, model_env.safety_spec.sample_initial(config.episodes, model_env.rng), model_env.horizon)
     return {"fit_mse": float(loss.detach()), "labelled_states": int(states.shape[0]), "imagined_safe_rate": _safe_share(traj),
             "imagined_return": float(traj.get(("next", "reward")).sum(-2).mean())}
+
+
+def imitate_tracker(model_env: SDEModelEnv, policy, tracker: TrajectoryTracker, states: torch.Tensor, labels: torch.Tensor,
+                    config: GuideConfig, generator: torch.Generator | None = None, explode_factor: float = 1e3) -> dict:
+    """:func:`distil_policy` on the tracker's ``labels`` at ``states``, then ``config.dagger_rounds`` rounds of DAgger in imagination.
+
+    Each round imagines the policy's own ``config.episodes`` runs from S0 through ``model_env`` (its
+    noise where ``config.model_noise``), labels every state at its step with ``tracker`` where the
+    tracker's force before the clip is within its bounds, adds them to the labels and fits the
+    policy again, warm, for ``config.dagger_fit_steps`` steps from ``config.dagger_fit_lr``.
+    Returns the last fit's numbers and, with rounds, ``dagger_kept_share`` (the last round's share of labelled states).
+    """
+    out = distil_policy(model_env, policy, states, labels, config, generator, explode_factor)
+    again = replace(config, fit_steps=config.dagger_fit_steps, fit_lr=config.dagger_fit_lr)
+    tracker = tracker.to(model_env.device)
+    for _ in range(config.dagger_rounds):
+        noise, model_env.process_noise = model_env.process_noise, model_env.process_noise and config.model_noise
+        try:
+            with torch.no_grad():
+                traj = model_env.imagine(policy, model_env.safety_spec.sample_initial(config.episodes, model_env.rng), model_env.horizon)
+        finally:
+            model_env.process_noise = noise
+        visited = traj.get("observation")
+        steps = torch.arange(visited.shape[1], device=visited.device).expand(visited.shape[0], -1).reshape(-1)
+        visited = visited.reshape(-1, visited.shape[-1])
+        with torch.no_grad():
+            raw = tracker.unclamped(steps, visited)
+        linear = ((raw >= tracker.low) & (raw <= tracker.high)).all(-1) & torch.isfinite(visited).all(-1)
+        states, labels = torch.cat([states, visited[linear]]), torch.cat([labels, raw[linear]])
+        out = distil_policy(model_env, policy, states, labels, again, generator, explode_factor)
+        out["dagger_kept_share"] = float(linear.float().mean())
+    return out
 
 
 class GuidedCollectionPolicy(TensorDictModuleBase):

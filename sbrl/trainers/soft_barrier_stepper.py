@@ -22,7 +22,7 @@ from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.guide_phase import (
-    GuideConfig, GuidedCollectionPolicy, distil_policy, guide_policy, imagined_labels, plan_metrics, plan_through_model,
+    GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, imitate_tracker, plan_metrics, plan_through_model,
 )
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
@@ -372,7 +372,8 @@ class SoftBarrierStepper(OptimizationStepper):
                     more, more_labels, metrics["guide/tracker_imagined_safe_rate"] = self.clock.timed(
                         "guide", imagined_labels, self.model_env, self.tracker, self.guide, generator)
                     states, labels = torch.cat([states, more]), torch.cat([labels, more_labels])
-                out = self.clock.timed("guide", distil_policy, self.model_env, policy, states, labels, self.guide, generator, self.explode_factor)
+                out = self.clock.timed("guide", imitate_tracker, self.model_env, policy, self.tracker, states, labels, self.guide, generator,
+                                       self.explode_factor)
                 metrics.update({f"guide/{k}": v for k, v in out.items()})
                 self.tracker, self.labelled, self.shares_left = None, [], []
             metrics["guide/replans"] = self.replans_done
