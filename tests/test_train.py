@@ -243,13 +243,13 @@ def test_the_cartpole_swing_preset_composes_into_a_valid_guide():
     assert cfg.env.iterations == 4 and cfg.algo.loop.policy_lr == 1e-4
 
 
-def test_the_learned_cartpole_swing_preset_composes_into_a_valid_real_distillation():
+def test_the_learned_cartpole_swing_preset_composes_into_a_valid_distillation_on_real_and_imagined_runs():
     from sbrl.trainers.algorithms.soft_barrier import SoftBarrierAlgorithm, guide_config
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("train", overrides=["env=cartpole", "+guide=cartpole_swing_learned"])
     guide = guide_config(cfg.algo)
-    assert guide.distil_on == "real" and guide.iterations == [0] and cfg.algo.model == "learned"
+    assert guide.distil_on == "both" and guide.tracks_real and guide.replans == 2 and guide.iterations == [0] and cfg.algo.model == "learned"
     assert cfg.env.iterations == len(guide.label_noise) + 1 and cfg.selection.rule == "last"
     SoftBarrierAlgorithm.check(cfg)
 

@@ -77,8 +77,9 @@ class GuideConfig:
             expert's), added to the labels, and the policy fitted again from where it is
             (``dagger_fit_steps`` steps from ``dagger_fit_lr``). A state-only policy imitates a
             time-varying tracker least well on the states it reaches itself: on cartpole (the
-            learned model, the tracker's real and imagined labels) one round raised the balanced
-            share from 84% to 98.6% at 99.8% safe (README). 0 (the default): none.
+            learned model, the tracker's real and imagined labels, seed 1) one round raised the
+            balanced share from 86% to 96% and lowered s_e from 100% to 98.2% (README). 0 (the
+            default): none.
         policy_phase: a guided iteration also runs the loop's policy phase after it.
         distil_on: where the tracker's labelled states come from. ``"imagined"`` (the default):
             imagined runs through the model, as above, in the guided iteration itself.
