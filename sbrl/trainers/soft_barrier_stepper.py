@@ -164,7 +164,9 @@ class SoftBarrierStepper(OptimizationStepper):
        collector's :class:`~sbrl.trainers.guide_phase.GuidedCollectionPolicy`) with the tracker
        for the next ``len(guide.label_noise)`` batches, one perturbation each, and after the
        last of them fits the policy to the tracker's actions at their states (step 3 rests from
-       the plan to that fit);
+       the plan to that fit; with ``"both"`` also at the tracker's imagined runs); a tracked batch
+       with more than ``guide.replan_above`` of its episodes unsafe drops the plan and plans again
+       through the model just refitted on it (at most ``guide.replans`` times);
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
        (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen), and with
        ``sizes.policy_bootstrap`` the value after each of them (``value_loss``),
