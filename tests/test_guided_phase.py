@@ -217,3 +217,28 @@ def test_dagger_rounds_add_the_policys_own_states_where_the_tracker_is_linear_an
     assert out["imagined_safe_rate"] > 0.9
     with pytest.raises(ValueError, match="dagger_rounds"):
         GuideConfig(dagger_rounds=-1)
+
+
+def test_refitted_gains_label_the_imagined_runs_and_the_dagger_rounds_at_the_fit(monkeypatch):
+    import sbrl.trainers.soft_barrier_stepper as stepper_module
+
+    guide = GuideConfig(**dict(SMALL, iterations=[0], distil_on="both", label_noise=[0.0], fit_gains="refitted", dagger_rounds=1,
+                               dagger_fit_steps=100))
+    real, known, policy, stepper = guided_loop(guide)
+    solved, original = [], stepper_module.track_plan
+
+    def spy(*args):
+        solved.append(original(*args))
+        return solved[-1]
+
+    monkeypatch.setattr(stepper_module, "track_plan", spy)
+    collection = GuidedCollectionPolicy(policy)
+    loop = stepper(collection)
+    loop.step(None, None)
+    collected_by = collection.tracker
+    out = loop.step(None, real.rollout(real.horizon, collection, break_when_any_done=False))
+    assert len(solved) == 1 and solved[0] is not collected_by and torch.allclose(solved[0].gains, collected_by.gains)  # the known model: same gains
+    assert out["guide/labelled_states"] > out["guide/real_labelled_states"] + 50 * real.horizon and 0 < out["guide/dagger_kept_share"] <= 1
+    for bad, match in ((dict(fit_gains="refitted"), "needs algo.guide.distil_on"), (dict(fit_gains="new"), "fit_gains='new' is unknown")):
+        with pytest.raises(ValueError, match=match):
+            GuideConfig(**bad)

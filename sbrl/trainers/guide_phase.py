@@ -94,6 +94,10 @@ class GuideConfig:
             ``"both"``: as ``"real"``, and at the fit the same tracker also labels ``episodes``
             imagined runs per share through the model as refitted by then, on the tracker's
             own real runs (the labels of both are fitted together).
+        fit_gains: with ``distil_on="real"`` or ``"both"``, the tracker that labels the imagined
+            runs and the DAgger rounds at the fit: ``"plan"`` (the default), the one that collected;
+            ``"refitted"``, its gains solved again along the same plan through the model as
+            refitted by then (the real labels stay those recorded).
         replans, replan_above: with ``distil_on="real"`` or ``"both"``, a tracked batch with more than
             ``replan_above`` of its episodes unsafe drops the labels of its plan and plans again,
             at that iteration, through the model just refitted on it (the tracker's own runs), at
@@ -124,6 +128,7 @@ class GuideConfig:
     dagger_fit_lr: float = 3e-4
     policy_phase: bool = False
     distil_on: str = "imagined"
+    fit_gains: str = "plan"
     replans: int = 0
     replan_above: float = 0.1
 
@@ -157,6 +162,11 @@ class GuideConfig:
             check_positive_int(f"algo.guide.{name}", getattr(self, name))
         check_positive_float("algo.guide.fit_lr", self.fit_lr)
         check_positive_float("algo.guide.dagger_fit_lr", self.dagger_fit_lr)
+        if self.fit_gains not in ("plan", "refitted"):
+            raise ValueError(f"algo.guide.fit_gains={self.fit_gains!r} is unknown; choose plan or refitted.")
+        if self.fit_gains == "refitted" and not self.tracks_real:
+            raise ValueError("algo.guide.fit_gains=refitted needs algo.guide.distil_on=real or both (the model is refitted on the tracker's "
+                             "real runs); set fit_gains=plan.")
         if not (isinstance(self.dagger_rounds, int) and self.dagger_rounds >= 0):
             raise ValueError(f"algo.guide.dagger_rounds={self.dagger_rounds!r} is invalid: expected an integer >= 0 (0: none).")
 
@@ -258,6 +268,21 @@ def _tracker_weights(model_env: SDEModelEnv, config: GuideConfig) -> tuple[list,
             "(one per state and action coordinate), or be null."
         )
     return q, r
+
+
+def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor, actions: torch.Tensor) -> TrajectoryTracker:
+    """The time-varying LQR tracker of the plan ``(states (T + 1, d), actions (T, m))`` on the model's noise-free step as it is now.
+
+    Example:
+        >>> from sbrl.envs import KnownModelEnv, make
+        >>> known = KnownModelEnv.from_env(make("sde2d"), batch_size=None, seed=0)
+        >>> config = GuideConfig(clearance=0.3, maxiter=20)
+        >>> plan, tracker = plan_through_model(known, config)
+        >>> bool(torch.allclose(track_plan(known, config, plan.states, plan.actions).gains, tracker.gains))
+        True
+    """
+    low, high = model_env.action_low.double().cpu(), model_env.action_high.double().cpu()
+    return TrajectoryTracker(_cpu_step(model_env), states, actions, *_tracker_weights(model_env, config), low, high)
 
 
 def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None, previous: tuple | None = None):

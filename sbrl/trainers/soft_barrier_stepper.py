@@ -22,7 +22,7 @@ from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.guide_phase import (
-    GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, imitate_tracker, plan_metrics, plan_through_model,
+    GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, imitate_tracker, plan_metrics, plan_through_model, track_plan,
 )
 from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
 from sbrl.trainers.policy_phase import fit_policy
@@ -370,7 +370,9 @@ class SoftBarrierStepper(OptimizationStepper):
             if self.labelled and (not self.shares_left or last):
                 states, labels = (torch.cat(parts).to(self.model_env.device) for parts in zip(*self.labelled))
                 metrics["guide/real_labelled_states"] = states.shape[0]
-                if self.guide.distil_on == "both":  # the same tracker on imagined runs through the model refitted on its real ones
+                if self.guide.fit_gains == "refitted":  # the same plan, its gains through the model refitted on the tracker's runs
+                    self.tracker = self.clock.timed("guide", track_plan, self.model_env, self.guide, *self.last_plan)
+                if self.guide.distil_on == "both":  # the tracker on imagined runs through the model refitted on its real ones
                     more, more_labels, metrics["guide/tracker_imagined_safe_rate"] = self.clock.timed(
                         "guide", imagined_labels, self.model_env, self.tracker, self.guide, generator)
                     states, labels = torch.cat([states, more]), torch.cat([labels, more_labels])
