@@ -314,8 +314,8 @@ class TrajectoryTracker(nn.Module):
         """Start counting steps again (the next call acts at step 0)."""
         self.t = 0
 
-    def act(self, t: int, state: torch.Tensor) -> torch.Tensor:
-        """The tracker's action at step ``t`` for a batch of states ``(*batch, d)``."""
+    def act(self, t, state: torch.Tensor) -> torch.Tensor:
+        """The tracker's action at step ``t`` (one for the batch, or one per state, as in :meth:`unclamped`) for states ``(*batch, d)``."""
         return self.unclamped(t, state).clamp(self.low, self.high)
 
     def unclamped(self, t, state: torch.Tensor) -> torch.Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 from dataclasses import dataclass, field, replace
@@ -363,13 +364,9 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
     if not isinstance(config, GuideConfig):
         raise TypeError(f"config must be a GuideConfig, got {type(config).__name__}.")
     clock = time.perf_counter()
-    spec, T, device = model_env.safety_spec, model_env.horizon, model_env.device
     plan, tracker = plan_through_model(model_env, config, policy, previous)
     states, labels, tracker_safe = imagined_labels(model_env, tracker, config, generator)
-    metrics = {
-        "plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
-        "plan_iterations": plan.iterations, "tracker_safe_rate": tracker_safe,
-    }
+    metrics = dict(_plan_numbers(plan), tracker_safe_rate=tracker_safe)
     metrics.update(imitate_tracker(model_env, policy, tracker, states, labels, config, generator, explode_factor))
     metrics["seconds"] = time.perf_counter() - clock
     return GuideResult(plan, tracker, metrics)
@@ -389,19 +386,30 @@ def imagined_labels(model_env: SDEModelEnv, tracker: TrajectoryTracker, config: 
     tracker = tracker.to(model_env.device)
     half = (model_env.action_high - model_env.action_low) / 2
     states, labels, tracker_safe = [], [], []
-    noise, model_env.process_noise = model_env.process_noise, model_env.process_noise and config.model_noise
+    with _model_noise(model_env, config.model_noise), torch.no_grad():
+        for sigma in config.label_noise:
+            actor = _PerturbedTracker(tracker, float(sigma) * half, generator)
+            tracker.restart()
+            traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
+            states.append(torch.cat(actor.states)), labels.append(torch.cat(actor.labels))
+            if sigma == 0:
+                tracker_safe.append(_safe_share(traj))
+    return torch.cat(states), torch.cat(labels), tracker_safe[0] if tracker_safe else float("nan")
+
+
+@contextlib.contextmanager
+def _model_noise(model_env: SDEModelEnv, on: bool):
+    """Within the block the model env samples its diffusion only where ``on`` and it did before; restored after."""
+    noise, model_env.process_noise = model_env.process_noise, model_env.process_noise and on
     try:
-        with torch.no_grad():
-            for sigma in config.label_noise:
-                actor = _PerturbedTracker(tracker, float(sigma) * half, generator)
-                tracker.restart()
-                traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
-                states.append(torch.cat(actor.states)), labels.append(torch.cat(actor.labels))
-                if sigma == 0:
-                    tracker_safe.append(_safe_share(traj))
+        yield
     finally:
         model_env.process_noise = noise
-    return torch.cat(states), torch.cat(labels), tracker_safe[0] if tracker_safe else float("nan")
+
+
+def _plan_numbers(plan: PlannedTrajectory) -> dict:
+    return {"plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
+            "plan_iterations": plan.iterations}
 
 
 def _safe_share(traj) -> float:
@@ -410,16 +418,11 @@ def _safe_share(traj) -> float:
 
 def plan_metrics(model_env: SDEModelEnv, plan: PlannedTrajectory, tracker: TrajectoryTracker, episodes: int) -> dict:
     """The plan's numbers and the unperturbed tracker's safe share on ``episodes`` noise-free imagined runs from S0."""
-    noise, model_env.process_noise = model_env.process_noise, False
-    try:
-        tracker.restart()
-        with torch.no_grad():
-            traj = model_env.imagine(TensorDictModule(tracker, ["observation"], ["action"]),
-                                     model_env.safety_spec.sample_initial(episodes, model_env.rng), model_env.horizon)
-    finally:
-        model_env.process_noise = noise
-    return {"plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
-            "plan_iterations": plan.iterations, "tracker_safe_rate": _safe_share(traj)}
+    tracker.restart()
+    with _model_noise(model_env, False), torch.no_grad():
+        traj = model_env.imagine(TensorDictModule(tracker, ["observation"], ["action"]),
+                                 model_env.safety_spec.sample_initial(episodes, model_env.rng), model_env.horizon)
+    return dict(_plan_numbers(plan), tracker_safe_rate=_safe_share(traj))
 
 
 def distil_policy(model_env: SDEModelEnv, policy, states: torch.Tensor, labels: torch.Tensor, config: GuideConfig,
@@ -469,12 +472,8 @@ def imitate_tracker(model_env: SDEModelEnv, policy, tracker: TrajectoryTracker, 
     again = replace(config, fit_steps=config.dagger_fit_steps, fit_lr=config.dagger_fit_lr)
     tracker = tracker.to(model_env.device)
     for _ in range(config.dagger_rounds):
-        noise, model_env.process_noise = model_env.process_noise, model_env.process_noise and config.model_noise
-        try:
-            with torch.no_grad():
-                traj = model_env.imagine(policy, model_env.safety_spec.sample_initial(config.episodes, model_env.rng), model_env.horizon)
-        finally:
-            model_env.process_noise = noise
+        with _model_noise(model_env, config.model_noise), torch.no_grad():
+            traj = model_env.imagine(policy, model_env.safety_spec.sample_initial(config.episodes, model_env.rng), model_env.horizon)
         visited = traj.get("observation")
         steps = torch.arange(visited.shape[1], device=visited.device).expand(visited.shape[0], -1).reshape(-1)
         visited = visited.reshape(-1, visited.shape[-1])
@@ -549,7 +548,7 @@ class GuidedCollectionPolicy(TensorDictModuleBase):
         observation = tensordict.get("observation")
         steps = tensordict.get("step_count").reshape(observation.shape[:-1])
         tracker = self.tracker.to(observation.device)
-        label = tracker.act(steps if steps.numel() > 1 else int(steps.reshape(())), observation)
+        label = tracker.act(steps, observation)
         sigma = torch.as_tensor(self.sigma, dtype=label.dtype, device=label.device)
         action = (label + sigma * torch.randn(label.shape, dtype=label.dtype, device=label.device)).clamp(tracker.low, tracker.high)
         self._states.append(observation.reshape(-1, observation.shape[-1]).detach().clone())
