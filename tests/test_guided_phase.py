@@ -8,7 +8,7 @@ from sbrl.envs import KnownModelEnv, make
 from sbrl.modules import DeterministicPolicy, SoftBarrier
 from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
 from sbrl.control.trajectory import TrajectoryTracker
-from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, guide_policy, plan_through_model
+from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, guide_policy, plan_metrics, plan_through_model, track_plan
 from sbrl.trainers.model_phase import collect_transitions
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
 
@@ -68,11 +68,25 @@ def test_plan_through_model_checks_the_tracker_weights_against_the_system():
         (dict(label_noise=[]), "label_noise"),
         (dict(push_share=2.0), "push_share"),
         (dict(fit_steps=0), "fit_steps"),
+        (dict(hold_within=0.0), "hold_within"),
     ],
 )
 def test_bad_guide_configs_are_rejected_with_the_value(bad, match):
     with pytest.raises(ValueError, match=match):
         GuideConfig(**bad)
+
+
+def test_with_hold_within_the_tracker_rests_where_the_plan_settles_and_every_tracker_of_the_plan_holds_alike():
+    known = KnownModelEnv.from_env(make("sde2d"), batch_size=None, seed=0)
+    config = GuideConfig(clearance=0.3, maxiter=20, hold_within=0.05)
+    plan, tracker = plan_through_model(known, config)
+    assert tracker.hold_from is not None and 0 < tracker.hold_from < known.horizon
+    assert torch.allclose(tracker.states[tracker.hold_from:], tracker.states[-1])        # the tail rests at one state
+    assert not torch.allclose(plan.states[tracker.hold_from:].float(), plan.states[-1].float())  # where the plan itself still moved
+    again = track_plan(known, config, plan.states, plan.actions)
+    assert again.hold_from == tracker.hold_from and torch.allclose(again.gains, tracker.gains)
+    assert plan_metrics(known, plan, tracker, 20)["hold_from"] == tracker.hold_from
+    assert plan_through_model(known, GuideConfig(clearance=0.3, maxiter=20))[1].hold_from is None
 
 
 def guided_loop(guide):

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from sbrl.control.trajectory import TrajectoryTracker, noise_free_step, plan_trajectory, step_jacobians
+from sbrl.control import discrete_riccati
+from sbrl.control.trajectory import TrajectoryTracker, hold_plan, noise_free_step, plan_trajectory, step_equilibrium, step_jacobians
 from sbrl.envs import KnownModelEnv, make
 
 F64 = torch.float64
@@ -59,6 +60,40 @@ def test_the_tracker_brings_a_perturbed_start_back_to_the_plan_where_the_plans_o
         open_loop = double_integrator(open_loop.unsqueeze(0), nominal.actions[t : t + 1].float()).squeeze(0)
     target = nominal.states[-1].float()
     assert (tracked - target).norm() < 0.05 < 0.5 < (open_loop - target).norm()
+
+
+def test_the_equilibrium_is_the_cartpoles_upright_rest_and_the_held_plan_rests_there_from_where_it_settles():
+    step = noise_free_step(KnownModelEnv.from_env(make("cartpole"), batch_size=None, seed=0))
+    s, a = step_equilibrium(step, torch.tensor([0.2, 0.05, 0.1, -0.1]), torch.tensor([0.5]))
+    assert torch.allclose(s, torch.tensor([0.2, 0.0, 0.0, 0.0], dtype=F64), atol=1e-6)   # at rest upright, where the cart is
+    assert abs(float(a)) < 1e-8
+    assert float((step(s[None], a[None])[0] - s).abs().max()) < 1e-9
+    states = torch.zeros(6, 4, dtype=F64)
+    states[:, 1] = torch.tensor([1.0, 0.5, 0.2, 0.02, 0.01, 0.005])                     # the pole settles from step 3 on
+    held, actions, k = hold_plan(step, states, torch.ones(5, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0])
+    assert k == 3 and torch.equal(held[:3], states[:3]) and float(held[3:].abs().max()) < 1e-6 and float(actions[3:].abs().max()) < 1e-8
+    unsettled = states.clone()
+    unsettled[-1, 1] = 0.5                                                                # ends away from every rest point
+    assert hold_plan(step, unsettled, torch.ones(5, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0])[2] is None
+
+
+def test_a_held_tracker_uses_the_stationary_lqr_at_the_rest_point_and_keeps_it_past_the_plans_end():
+    states, actions = torch.zeros(21, 2, dtype=F64), torch.zeros(20, 1, dtype=F64)
+    states[:5, 0] = torch.linspace(1.0, 0.0, 5, dtype=F64)
+    held = TrajectoryTracker(double_integrator, states, actions, [10.0, 1.0], [0.1], [-5.0], [5.0], hold_from=5)
+    A, B = (j[0] for j in step_jacobians(double_integrator, states[:1], actions[:1]))
+    gain, _ = discrete_riccati(A, B, torch.diag(torch.tensor([10.0, 1.0], dtype=F64)), torch.tensor([[0.1]], dtype=F64))
+    assert held.hold_from == 5 and torch.allclose(held.gains[5:], gain.float().expand(15, 1, 2))
+    plain = TrajectoryTracker(double_integrator, states, actions, [10.0, 1.0], [0.1], [-5.0], [5.0])
+    assert plain.hold_from is None and not torch.allclose(plain.gains[-1], gain.float(), atol=1e-3)   # the plain one's ends with the horizon
+    state = torch.tensor([0.3, 0.0])
+    for t in range(60):                                                                   # three plans long: the hold keeps the rest
+        state = double_integrator(state[None].double(), held.act(t, state)[None].double())[0].float()
+    assert state.abs().max() < 1e-3
+    restored = TrajectoryTracker.from_buffers(held.state_dict())
+    assert restored.hold_from == 5 and torch.equal(restored.gains, held.gains)
+    with pytest.raises(ValueError, match="hold_from=20 is invalid"):
+        TrajectoryTracker(double_integrator, states, actions, [10.0, 1.0], [0.1], [-5.0], [5.0], hold_from=20)
 
 
 def test_the_noise_free_step_is_the_systems_and_the_models_own():

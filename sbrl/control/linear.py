@@ -30,12 +30,36 @@ def linearize(system, state, action) -> tuple[torch.Tensor, torch.Tensor]:
     return A, B
 
 
+def discrete_riccati(Ad, Bd, Q, R, iterations: int = 10_000, tolerance: float = 1e-10) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(K, P)`` of the infinite-horizon LQR of the discrete-time pair ``s' = Ad s + Bd u``: the gain and the cost-to-go.
+
+    The discrete Riccati equation is iterated to ``tolerance``; ``u = -K s`` minimises
+    ``sum s' Q s + u' R u`` per step, from ``s`` at the cost ``s' P s``. Raises ``RuntimeError`` when it does
+    not converge.
+
+    Example:
+        >>> K, P = discrete_riccati(torch.tensor([[1.0]]), torch.tensor([[1.0]]), torch.eye(1), torch.eye(1))
+        >>> round(float(K), 3), round(float(P), 3)                    # P = (1 + sqrt 5) / 2
+        (0.618, 1.618)
+    """
+    iterations = check_positive_int("iterations", iterations)
+    Ad, Bd, Q, R = (torch.as_tensor(x, dtype=torch.float64) for x in (Ad, Bd, Q, R))
+    P = Q.clone()
+    for _ in range(iterations):
+        K = torch.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
+        update = Q + Ad.T @ P @ (Ad - Bd @ K)
+        if bool((update - P).abs().max() <= tolerance * (1 + P.abs().max())):
+            return torch.linalg.solve(R + Bd.T @ update @ Bd, Bd.T @ update @ Ad), update
+        P = update
+    raise RuntimeError(f"the discrete Riccati iteration did not converge in {iterations} steps; is (A, B) stabilisable?")
+
+
 def discrete_lqr(A, B, Q, R, dt: float, iterations: int = 10_000, tolerance: float = 1e-10) -> torch.Tensor:
     """The gain ``K`` of the infinite-horizon discrete LQR of ``ds/dt = A s + B u`` held for ``dt`` (zero-order hold).
 
-    The continuous pair is discretised exactly (``exp`` of the augmented matrix), then the discrete
-    Riccati equation is iterated to ``tolerance``. The control ``u = -K s`` minimises
-    ``sum s' Q s + u' R u`` per step. Raises ``RuntimeError`` when it does not converge.
+    The continuous pair is discretised exactly (``exp`` of the augmented matrix), then solved by
+    :func:`discrete_riccati`. The control ``u = -K s`` minimises ``sum s' Q s + u' R u`` per step.
+    Raises ``RuntimeError`` when it does not converge.
 
     Example:
         >>> K = discrete_lqr(torch.tensor([[0.0, 1.0], [0.0, 0.0]]), torch.tensor([[0.0], [1.0]]), torch.eye(2), torch.eye(1), dt=0.1)
@@ -43,21 +67,12 @@ def discrete_lqr(A, B, Q, R, dt: float, iterations: int = 10_000, tolerance: flo
         [0.92, 1.64]
     """
     dt = check_positive_float("dt", dt)
-    iterations = check_positive_int("iterations", iterations)
-    A, B, Q, R = (torch.as_tensor(x, dtype=torch.float64) for x in (A, B, Q, R))
+    A, B = (torch.as_tensor(x, dtype=torch.float64) for x in (A, B))
     n, m = B.shape
     augmented = torch.zeros(n + m, n + m, dtype=torch.float64)
     augmented[:n, :n], augmented[:n, n:] = A, B
     held = torch.linalg.matrix_exp(augmented * dt)
-    Ad, Bd = held[:n, :n], held[:n, n:]
-    P = Q.clone()
-    for _ in range(iterations):
-        K = torch.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
-        update = Q + Ad.T @ P @ (Ad - Bd @ K)
-        if bool((update - P).abs().max() <= tolerance * (1 + P.abs().max())):
-            return torch.linalg.solve(R + Bd.T @ update @ Bd, Bd.T @ update @ Ad)
-        P = update
-    raise RuntimeError(f"the discrete Riccati iteration did not converge in {iterations} steps; is (A, B) stabilisable?")
+    return discrete_riccati(held[:n, :n], held[:n, n:], Q, R, iterations, tolerance)[0]
 
 
 class LinearFeedback(nn.Module):

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from sbrl._validation import check_last_dim, check_positive_float, check_positive_int
+from sbrl.control.linear import discrete_riccati
 from sbrl.envs.sde_model_env import KnownModelEnv, SDEModelEnv
 
 StepFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -73,6 +74,68 @@ def step_jacobians(step: StepFn, states: torch.Tensor, actions: torch.Tensor) ->
     ds = torch.stack([torch.zeros_like(s) if g is None else g for g, _ in rows], dim=1)
     da = torch.stack([torch.zeros_like(a) if g is None else g for _, g in rows], dim=1)
     return ds, da
+
+
+def step_equilibrium(step: StepFn, state, action, iterations: int = 50, pull: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """The state-action pair nearest ``(state, action)`` that ``step`` keeps in place: ``step(s*, a*) = s*``, in float64.
+
+    Gauss-Newton on the residual ``step(s, a) - s``, with a pull of weight ``pull`` towards
+    ``state`` that picks the nearest of a family of equilibria (a cart at rest is one at every
+    position) and keeps the linear solves well posed.
+
+    Example:
+        >>> step = lambda s, a: s + 0.1 * (a - s)                   # rests where s = a
+        >>> s, a = step_equilibrium(step, torch.tensor([1.0]), torch.tensor([0.0]))
+        >>> round(float(s), 3), round(float(a), 3)
+        (1.0, 1.0)
+    """
+    target = torch.as_tensor(state, dtype=torch.float64).reshape(-1)
+    s, a = target.clone(), torch.as_tensor(action, dtype=torch.float64).reshape(-1).clone()
+    d, m = s.numel(), a.numel()
+    eye = torch.eye(d, dtype=torch.float64)
+    for _ in range(check_positive_int("iterations", iterations)):
+        A, B = (j[0] for j in step_jacobians(step, s[None], a[None]))
+        with torch.no_grad():
+            residual = torch.cat([step(s[None], a[None])[0] - s, pull * (s - target)])
+        jacobian = torch.cat([torch.cat([A - eye, B], 1), torch.cat([pull * eye, torch.zeros(d, m, dtype=torch.float64)], 1)])
+        delta = torch.linalg.lstsq(jacobian, -residual[:, None]).solution.squeeze(-1)
+        s, a = s + delta[:d], a + delta[d:]
+        if float(delta.abs().max()) < 1e-12:
+            break
+    return s, a
+
+
+def hold_plan(step: StepFn, states, actions, within: float, scale, action_low, action_high) -> tuple[torch.Tensor, torch.Tensor, int | None]:
+    """The plan with its settled tail replaced by ``step``'s equilibrium nearest its end: ``(states, actions, hold_from)``.
+
+    The equilibrium ``(s*, a*)`` is :func:`step_equilibrium` from the plan's last state and action;
+    ``hold_from`` is the first step from which every planned state stays within ``within * scale``
+    of ``s*`` on every coordinate (``scale``: per coordinate, e.g. S's half-widths). From it on the
+    plan is ``s*`` and ``a*``. Where the plan does not settle, ``s*`` lies further than that from
+    its end or ``a*`` is out of the bounds, the plan comes back as it is, with ``hold_from`` ``None``.
+
+    Example:
+        >>> step = lambda s, a: s + 0.1 * a                         # at rest with a = 0
+        >>> states = torch.tensor([[1.0], [0.5], [0.02], [0.01], [0.0]])
+        >>> held, acts, k = hold_plan(step, states, torch.tensor([[-5.0], [-4.5], [-0.1], [-0.1]]), 0.05, [1.0], [-9.0], [9.0])
+        >>> k, held.squeeze(-1).tolist(), acts.squeeze(-1).tolist()
+        (2, [1.0, 0.5, 0.0, 0.0, 0.0], [-5.0, -4.5, 0.0, 0.0])
+    """
+    states, actions = torch.as_tensor(states, dtype=torch.float64), torch.as_tensor(actions, dtype=torch.float64)
+    within = check_positive_float("within", within)
+    scale = torch.as_tensor(scale, dtype=torch.float64).reshape(-1)
+    low, high = (torch.as_tensor(v, dtype=torch.float64).reshape(-1) for v in (action_low, action_high))
+    s_eq, a_eq = step_equilibrium(step, states[-1], actions[-1])
+    near = ((states - s_eq).abs() / scale).amax(-1) <= within                    # (T + 1,)
+    settled = near.flip(0).cumprod(0).flip(0).bool()                             # near from here to the end
+    if not bool(settled[-1]) or not bool(((a_eq >= low) & (a_eq <= high)).all()):
+        return states, actions, None
+    k = int((~settled).sum())
+    if k >= actions.shape[0]:
+        return states, actions, None
+    states, actions = states.clone(), actions.clone()
+    states[k:], actions[k:] = s_eq, a_eq
+    return states, actions, k
 
 
 @dataclass
@@ -248,7 +311,11 @@ class TrajectoryTracker(nn.Module):
 
     The gains come from a backward Riccati recursion over the linearisations of ``step`` along
     ``(S, U)`` (:func:`step_jacobians`), with per-step costs ``(s - S_t)' Q (s - S_t) + (a - U_t)' R (a - U_t)``
-    and ``10 Q`` at the end. :meth:`act` is the controller at a given step; as a module (for
+    and ``10 Q`` at the end. With ``hold_from`` the plan rests at an equilibrium from that step on
+    (:func:`hold_plan`): there the gain is the stationary LQR's of the linearisation at it
+    (:func:`~sbrl.control.linear.discrete_riccati`), whose cost-to-go ends the recursion before it,
+    so that the tracker stabilises the rest point as a time-invariant law, without the end's
+    effects. :meth:`act` is the controller at a given step; as a module (for
     rollouts) its step index is the number of calls since :meth:`restart`, one call per step of a
     batched rollout, and past the plan's end it keeps the last gain.
 
@@ -258,6 +325,7 @@ class TrajectoryTracker(nn.Module):
         state_weights: ``(d,)`` the diagonal of Q.
         action_weights: ``(m,)`` the diagonal of R.
         action_low, action_high: ``(m,)`` the action bounds.
+        hold_from: the step from which the plan rests at an equilibrium (``None``: it does not).
 
     Example:
         >>> step = lambda s, a: s + 0.1 * a
@@ -265,9 +333,12 @@ class TrajectoryTracker(nn.Module):
         >>> tracker = TrajectoryTracker(step, *plan, [1.0], [0.1], [-1.0], [1.0])
         >>> float(tracker.act(0, torch.tensor([[0.5]]))) < 0                 # pushes back towards the plan
         True
+        >>> held = TrajectoryTracker(step, *plan, [1.0], [0.1], [-1.0], [1.0], hold_from=4)
+        >>> bool(torch.allclose(held.gains[4:], held.gains[9])), held.hold_from
+        (True, 4)
     """
 
-    def __init__(self, step: StepFn, states, actions, state_weights, action_weights, action_low, action_high):
+    def __init__(self, step: StepFn, states, actions, state_weights, action_weights, action_low, action_high, hold_from: int | None = None):
         super().__init__()
         f64 = torch.float64
         states, actions = torch.as_tensor(states, dtype=f64), torch.as_tensor(actions, dtype=f64)
@@ -279,14 +350,21 @@ class TrajectoryTracker(nn.Module):
         check_last_dim("action_weights", r.diagonal(), actions.shape[1])
         if not bool((q.diagonal() >= 0).all()) or not bool((r.diagonal() > 0).all()):
             raise ValueError(f"state_weights must be >= 0 and action_weights > 0, got {q.diagonal().tolist()} and {r.diagonal().tolist()}.")
+        T = actions.shape[0]
+        if hold_from is not None and not (isinstance(hold_from, int) and 0 <= hold_from < T):
+            raise ValueError(f"hold_from={hold_from!r} is invalid: expected a step in [0, {T}) of the plan, or None.")
         a, b = step_jacobians(step, states[:-1], actions)
-        p, gains = 10 * q, []
-        for k in reversed(range(actions.shape[0])):
+        p, gains, end, held = 10 * q, [], T, []
+        if hold_from is not None:  # the rest point's stationary LQR, and its cost-to-go where the recursion starts
+            gain, p = discrete_riccati(a[hold_from], b[hold_from], q, r)
+            end, held = hold_from, [gain] * (T - hold_from)
+        for k in reversed(range(end)):
             gain = torch.linalg.solve(r + b[k].T @ p @ b[k], b[k].T @ p @ a[k])
             p = q + a[k].T @ p @ (a[k] - b[k] @ gain)
             p = 0.5 * (p + p.T)
             gains.append(gain)
-        self.register_buffer("gains", torch.stack(gains[::-1]).float())
+        self.register_buffer("gains", torch.stack(gains[::-1] + held).float())
+        self.register_buffer("hold_step", torch.tensor(-1 if hold_from is None else hold_from))
         self.register_buffer("states", states.float())
         self.register_buffer("actions", actions.float())
         self.register_buffer("low", torch.as_tensor(action_low, dtype=torch.float32).reshape(-1))
@@ -303,8 +381,15 @@ class TrajectoryTracker(nn.Module):
         nn.Module.__init__(tracker)
         for name in ("gains", "states", "actions", "low", "high"):
             tracker.register_buffer(name, torch.as_tensor(buffers[name]).float().clone())
+        tracker.register_buffer("hold_step", torch.as_tensor(buffers.get("hold_step", -1)).long().clone())
         tracker.t = 0
         return tracker
+
+    @property
+    def hold_from(self) -> int | None:
+        """The step from which the plan rests at an equilibrium, held by the stationary gain (``None``: no hold)."""
+        step = int(self.hold_step)
+        return None if step < 0 else step
 
     @property
     def horizon(self) -> int:

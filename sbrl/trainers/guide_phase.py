@@ -13,7 +13,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 
 from sbrl._validation import check_positive_float, check_positive_int
-from sbrl.control.trajectory import PlannedTrajectory, TrajectoryTracker, noise_free_step, plan_trajectory
+from sbrl.control.trajectory import PlannedTrajectory, TrajectoryTracker, hold_plan, noise_free_step, plan_trajectory
 from sbrl.envs.safety_spec import NormReward
 from sbrl.envs.sde_model_env import SDEModelEnv
 from sbrl.trainers.common import DivergenceGuard, guarded_step
@@ -55,6 +55,12 @@ class GuideConfig:
             velocities, the first solve stopped at J -124.0 where the velocities alone gave -56.2
             (the exact dynamics, 700 iterations).
         state_weights: the tracker's Q diagonal (``None``: 1 / half-width^2 of S's box).
+        hold_within: where the plan settles within this share of S's half-widths (on every
+            coordinate) of the model's equilibrium nearest its end, the tracker holds that
+            equilibrium from then on by the stationary LQR of the model there
+            (:func:`~sbrl.control.trajectory.hold_plan`): a time-invariant law at the rest point,
+            which a state-only policy can imitate, in place of the plan's own tail, which ends
+            with the horizon (``None``, the default: the tracker follows the plan to its end).
         action_weights: the tracker's R diagonal (``None``: 1 / half-range^2 of the actions).
         label_noise: the perturbations' standard deviations, as shares of the action half-range,
             one set of ``episodes`` imagined runs each.
@@ -117,6 +123,7 @@ class GuideConfig:
     bounded_states: Optional[list] = None
     state_weights: Optional[list] = None
     action_weights: Optional[list] = None
+    hold_within: Optional[float] = None
     label_noise: list = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])
     smoothing: float = 0.05
     model_noise: bool = True
@@ -152,6 +159,8 @@ class GuideConfig:
             raise ValueError(f"algo.guide.push_share={self.push_share!r} is invalid: expected a share of the action half-range in [0, 1].")
         if self.bounded_states is not None and not all(isinstance(i, int) and i >= 0 for i in self.bounded_states):
             raise ValueError(f"algo.guide.bounded_states={list(self.bounded_states)!r} is invalid: expected state indices >= 0, or null (all).")
+        if self.hold_within is not None:
+            check_positive_float("algo.guide.hold_within", self.hold_within)
         if not (isinstance(self.replans, int) and self.replans >= 0):
             raise ValueError(f"algo.guide.replans={self.replans!r} is invalid: expected an integer >= 0 (0: never replan).")
         if self.replans and not self.tracks_real:
@@ -271,8 +280,11 @@ def _tracker_weights(model_env: SDEModelEnv, config: GuideConfig) -> tuple[list,
     return q, r
 
 
-def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor, actions: torch.Tensor) -> TrajectoryTracker:
+def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor, actions: torch.Tensor, step=None) -> TrajectoryTracker:
     """The time-varying LQR tracker of the plan ``(states (T + 1, d), actions (T, m))`` on the model's noise-free step as it is now.
+
+    With ``config.hold_within`` the plan's settled tail is held at the model's equilibrium
+    (:func:`~sbrl.control.trajectory.hold_plan`). ``step``: the model's noise-free step, if taken already.
 
     Example:
         >>> from sbrl.envs import KnownModelEnv, make
@@ -282,8 +294,13 @@ def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor
         >>> bool(torch.allclose(track_plan(known, config, plan.states, plan.actions).gains, tracker.gains))
         True
     """
+    step = _cpu_step(model_env) if step is None else step
     low, high = model_env.action_low.double().cpu(), model_env.action_high.double().cpu()
-    return TrajectoryTracker(_cpu_step(model_env), states, actions, *_tracker_weights(model_env, config), low, high)
+    hold_from = None
+    if config.hold_within is not None:
+        box_low, box_high = (v.double().cpu() for v in model_env.safety_spec.state_box())
+        states, actions, hold_from = hold_plan(step, states, actions, config.hold_within, (box_high - box_low) / 2, low, high)
+    return TrajectoryTracker(step, states, actions, *_tracker_weights(model_env, config), low, high, hold_from=hold_from)
 
 
 def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None, previous: tuple | None = None):
@@ -307,7 +324,6 @@ def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None,
     free[list(range(spec.state_dim)) if config.bounded_states is None else list(config.bounded_states)] = False
     inf = torch.tensor(float("inf"), dtype=torch.float64)
     state_low, state_high = box_low.where(~free, -inf), box_high.where(~free, inf)
-    q, r = _tracker_weights(model_env, config)
     spec64 = copy.deepcopy(spec).cpu().double()
     reward, plan = planner_reward(spec64, config.smoothing), None
     guess = _guess(model_env, step, start, policy, config, previous, spec64.unsafe_margin)
@@ -321,7 +337,7 @@ def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None,
         guess = (plan.states, plan.actions)
     with torch.no_grad():  # the plan's own return under the true reward
         plan.total_reward = float(spec64.reward(plan.states[:-1], plan.actions).sum())
-    return plan, TrajectoryTracker(step, plan.states, plan.actions, q, r, low, high)
+    return plan, track_plan(model_env, config, plan.states, plan.actions, step)
 
 
 def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: tuple | None = None,
@@ -366,7 +382,7 @@ def guide_policy(model_env: SDEModelEnv, policy, config: GuideConfig, previous: 
     clock = time.perf_counter()
     plan, tracker = plan_through_model(model_env, config, policy, previous)
     states, labels, tracker_safe = imagined_labels(model_env, tracker, config, generator)
-    metrics = dict(_plan_numbers(plan), tracker_safe_rate=tracker_safe)
+    metrics = dict(_plan_numbers(plan, tracker), tracker_safe_rate=tracker_safe)
     metrics.update(imitate_tracker(model_env, policy, tracker, states, labels, config, generator, explode_factor))
     metrics["seconds"] = time.perf_counter() - clock
     return GuideResult(plan, tracker, metrics)
@@ -407,9 +423,9 @@ def _model_noise(model_env: SDEModelEnv, on: bool):
         model_env.process_noise = noise
 
 
-def _plan_numbers(plan: PlannedTrajectory) -> dict:
+def _plan_numbers(plan: PlannedTrajectory, tracker: TrajectoryTracker) -> dict:
     return {"plan_return": plan.total_reward, "plan_defect": plan.max_defect, "plan_clearance": plan.min_clearance,
-            "plan_iterations": plan.iterations}
+            "plan_iterations": plan.iterations, "hold_from": -1 if tracker.hold_from is None else tracker.hold_from}
 
 
 def _safe_share(traj) -> float:
@@ -422,7 +438,7 @@ def plan_metrics(model_env: SDEModelEnv, plan: PlannedTrajectory, tracker: Traje
     with _model_noise(model_env, False), torch.no_grad():
         traj = model_env.imagine(TensorDictModule(tracker, ["observation"], ["action"]),
                                  model_env.safety_spec.sample_initial(episodes, model_env.rng), model_env.horizon)
-    return dict(_plan_numbers(plan), tracker_safe_rate=_safe_share(traj))
+    return dict(_plan_numbers(plan, tracker), tracker_safe_rate=_safe_share(traj))
 
 
 def distil_policy(model_env: SDEModelEnv, policy, states: torch.Tensor, labels: torch.Tensor, config: GuideConfig,
