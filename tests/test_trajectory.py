@@ -72,8 +72,12 @@ def test_the_equilibrium_is_the_cartpoles_upright_rest_and_the_held_plan_rests_t
     states[:, 1] = torch.tensor([1.0, 0.5, 0.2, 0.02, 0.01, 0.005])                     # the pole settles from step 3 on
     held, actions, k = hold_plan(step, states, torch.ones(5, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0])
     assert k == 3 and torch.equal(held[:3], states[:3]) and float(held[3:].abs().max()) < 1e-6 and float(actions[3:].abs().max()) < 1e-8
+    drifting = states.clone()
+    drifting[-1, 1] = 0.5                                                                 # settles, then falls off at the horizon's end
+    held, _, k = hold_plan(step, drifting, torch.ones(5, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0])
+    assert k == 3 and float(held[3:].abs().max()) < 1e-6                                  # held from where it settled, to the end
     unsettled = states.clone()
-    unsettled[-1, 1] = 0.5                                                                # ends away from every rest point
+    unsettled[:, 1] = torch.linspace(1.0, 0.0, 6, dtype=F64)                              # still swinging at every step
     assert hold_plan(step, unsettled, torch.ones(5, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0])[2] is None
 
 

@@ -106,33 +106,39 @@ def step_equilibrium(step: StepFn, state, action, iterations: int = 50, pull: fl
 
 
 def hold_plan(step: StepFn, states, actions, within: float, scale, action_low, action_high) -> tuple[torch.Tensor, torch.Tensor, int | None]:
-    """The plan with its settled tail replaced by ``step``'s equilibrium nearest its end: ``(states, actions, hold_from)``.
+    """The plan with its settled tail replaced by ``step``'s equilibrium where it settles: ``(states, actions, hold_from)``.
 
-    The equilibrium ``(s*, a*)`` is :func:`step_equilibrium` from the plan's last state and action;
-    ``hold_from`` is the first step from which every planned state stays within ``within * scale``
-    of ``s*`` on every coordinate (``scale``: per coordinate, e.g. S's half-widths). From it on the
-    plan is ``s*`` and ``a*``. Where the plan does not settle, ``s*`` lies further than that from
-    its end or ``a*`` is out of the bounds, the plan comes back as it is, with ``hold_from`` ``None``.
+    The settle point is the plan's slowest step in its second half (the smallest largest change
+    of a coordinate, in units of ``scale``: per coordinate, e.g. S's half-widths); the equilibrium
+    ``(s*, a*)`` is :func:`step_equilibrium` from its state and action. ``hold_from`` is the first
+    step of the stretch, ending at the settle point, over which every planned state is within
+    ``within * scale`` of ``s*`` on every coordinate; from it on the plan is ``s*`` and ``a*``,
+    so a finite-horizon plan that drifts off again in its last steps (nothing after its horizon
+    asks it to stay) comes back held. Where the settle point is further than that from ``s*`` (the
+    plan does not settle) or ``a*`` is out of the bounds, the plan comes back as it is, with
+    ``hold_from`` ``None``.
 
     Example:
         >>> step = lambda s, a: s + 0.1 * a                         # at rest with a = 0
-        >>> states = torch.tensor([[1.0], [0.5], [0.02], [0.01], [0.0]])
-        >>> held, acts, k = hold_plan(step, states, torch.tensor([[-5.0], [-4.5], [-0.1], [-0.1]]), 0.05, [1.0], [-9.0], [9.0])
+        >>> states = torch.tensor([[1.0], [0.5], [0.0], [0.0], [0.3]])   # settles, then drifts off
+        >>> held, acts, k = hold_plan(step, states, torch.tensor([[-5.0], [-5.0], [0.0], [3.0]]), 0.05, [1.0], [-9.0], [9.0])
         >>> k, held.squeeze(-1).tolist(), acts.squeeze(-1).tolist()
-        (2, [1.0, 0.5, 0.0, 0.0, 0.0], [-5.0, -4.5, 0.0, 0.0])
+        (2, [1.0, 0.5, 0.0, 0.0, 0.0], [-5.0, -5.0, 0.0, 0.0])
     """
     states, actions = torch.as_tensor(states, dtype=torch.float64), torch.as_tensor(actions, dtype=torch.float64)
     within = check_positive_float("within", within)
     scale = torch.as_tensor(scale, dtype=torch.float64).reshape(-1)
     low, high = (torch.as_tensor(v, dtype=torch.float64).reshape(-1) for v in (action_low, action_high))
-    s_eq, a_eq = step_equilibrium(step, states[-1], actions[-1])
+    T = actions.shape[0]
+    motion = ((states[1:] - states[:-1]).abs() / scale).amax(-1)                # (T,)
+    settle = T // 2 + int(motion[T // 2 :].argmin())
+    s_eq, a_eq = step_equilibrium(step, states[settle], actions[settle])
     near = ((states - s_eq).abs() / scale).amax(-1) <= within                    # (T + 1,)
-    settled = near.flip(0).cumprod(0).flip(0).bool()                             # near from here to the end
-    if not bool(settled[-1]) or not bool(((a_eq >= low) & (a_eq <= high)).all()):
+    if not bool(near[settle]) or not bool(((a_eq >= low) & (a_eq <= high)).all()):
         return states, actions, None
-    k = int((~settled).sum())
-    if k >= actions.shape[0]:
-        return states, actions, None
+    k = settle
+    while k > 0 and bool(near[k - 1]):
+        k -= 1
     states, actions = states.clone(), actions.clone()
     states[k:], actions[k:] = s_eq, a_eq
     return states, actions, k
