@@ -56,8 +56,8 @@ class GuideConfig:
             (the exact dynamics, 700 iterations).
         state_weights: the tracker's Q diagonal (``None``: 1 / half-width^2 of S's box).
         hold_within: where the plan settles within this share of S's half-widths (on every
-            coordinate) of the model's equilibrium nearest its end, the tracker holds that
-            equilibrium from then on by the stationary LQR of the model there
+            coordinate) of the model's equilibrium nearest its slowest step in its second half,
+            the tracker holds that equilibrium from then on by the stationary LQR of the model there
             (:func:`~sbrl.control.trajectory.hold_plan`): a time-invariant law at the rest point,
             which a state-only policy can imitate, in place of the plan's own tail, which ends
             with the horizon (``None``, the default: the tracker follows the plan to its end).
