@@ -8,7 +8,7 @@ from sbrl.envs import KnownModelEnv, make
 from sbrl.modules import DeterministicPolicy, SoftBarrier
 from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
 from sbrl.control.trajectory import TrajectoryTracker
-from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, guide_policy, plan_metrics, plan_through_model, track_plan
+from sbrl.trainers.guide_phase import GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, plan_metrics, plan_through_model, track_plan
 from sbrl.trainers.model_phase import collect_transitions
 from sbrl.trainers.soft_barrier_stepper import PhaseSizes, SoftBarrierStepper
 
@@ -69,6 +69,7 @@ def test_plan_through_model_checks_the_tracker_weights_against_the_system():
         (dict(push_share=2.0), "push_share"),
         (dict(fit_steps=0), "fit_steps"),
         (dict(hold_within=0.0), "hold_within"),
+        (dict(imagined_runs="unsafe"), "imagined_runs='unsafe' is unknown"),
     ],
 )
 def test_bad_guide_configs_are_rejected_with_the_value(bad, match):
@@ -219,6 +220,20 @@ def test_distilling_on_both_adds_the_trackers_imagined_runs_through_the_model_to
     assert out["guide/real_labelled_states"] == per_batch and out["guide/labelled_states"] == per_batch + 50 * real.horizon
     assert out["guide/tracker_imagined_safe_rate"] == 1.0 and not collection.armed
 
+
+
+def test_imagined_runs_safe_keeps_only_the_trackers_runs_that_stay_out_of_su():
+    real, known, policy = sde2d_pieces()
+    config = GuideConfig(**dict(SMALL, label_noise=[0.0, 3.0], episodes=200))
+    _, tracker = plan_through_model(known, config)
+    every, _, safe_rate = imagined_labels(known, tracker, config, torch.Generator().manual_seed(0))
+    kept, labels, _ = imagined_labels(known, tracker, GuideConfig(**dict(SMALL, label_noise=[0.0, 3.0], episodes=200, imagined_runs="safe")),
+                                      torch.Generator().manual_seed(0))
+    T = known.horizon
+    assert every.shape[0] == 2 * 200 * T and labels.shape[0] == kept.shape[0] and kept.shape[0] % T == 0
+    assert safe_rate > 0.9 and kept.shape[0] < every.shape[0]                # the tracker's own runs safe, the widely perturbed ones not all
+    margin = known.safety_spec.unsafe_margin                                   # positive in Su
+    assert float(margin(every).amax()) > 0 >= float(margin(kept).amax())
 
 
 def test_dagger_rounds_add_the_policys_own_states_where_the_tracker_is_linear_and_fit_again():

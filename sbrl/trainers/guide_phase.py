@@ -105,6 +105,11 @@ class GuideConfig:
             runs and the DAgger rounds at the fit: ``"plan"`` (the default), the one that collected;
             ``"refitted"``, its gains solved again along the same plan through the model as
             refitted by then (the real labels stay those recorded).
+        imagined_runs: with ``distil_on="both"``, which of the tracker's imagined runs label states:
+            ``"all"`` (the default) or ``"safe"``, those that stay out of Su. The tracker's real runs
+            were safe where its imagined ones are not, so those are the model's errors; on
+            cartpole (the learned model, seed 1, ``hold_within=0.05``) the tracker was 26% safe
+            in the refitted model's imagination and 100% on the real system (README).
         replans, replan_above: with ``distil_on="real"`` or ``"both"``, a tracked batch with more than
             ``replan_above`` of its episodes unsafe drops the labels of its plan and plans again,
             at that iteration, through the model just refitted on it (the tracker's own runs), at
@@ -137,6 +142,7 @@ class GuideConfig:
     policy_phase: bool = False
     distil_on: str = "imagined"
     fit_gains: str = "plan"
+    imagined_runs: str = "all"
     replans: int = 0
     replan_above: float = 0.1
 
@@ -172,6 +178,8 @@ class GuideConfig:
             check_positive_int(f"algo.guide.{name}", getattr(self, name))
         check_positive_float("algo.guide.fit_lr", self.fit_lr)
         check_positive_float("algo.guide.dagger_fit_lr", self.dagger_fit_lr)
+        if self.imagined_runs not in ("all", "safe"):
+            raise ValueError(f"algo.guide.imagined_runs={self.imagined_runs!r} is unknown; choose all or safe.")
         if self.fit_gains not in ("plan", "refitted"):
             raise ValueError(f"algo.guide.fit_gains={self.fit_gains!r} is unknown; choose plan or refitted.")
         if self.fit_gains == "refitted" and not self.tracks_real:
@@ -395,8 +403,9 @@ def imagined_labels(model_env: SDEModelEnv, tracker: TrajectoryTracker, config: 
     For each ``sigma`` of ``config.label_noise`` (a share of the action half-range) the tracker
     drives the runs from S0 through ``model_env`` (its noise where ``config.model_noise``), its
     actions perturbed by N(0, (sigma * half-range)^2); every visited state is labelled with the
-    tracker's unperturbed action at that step. ``tracker_safe_rate`` is the imagined safe share of
-    the unperturbed runs (NaN without a share of 0).
+    tracker's unperturbed action at that step; with ``config.imagined_runs="safe"`` only the runs
+    that stay out of Su are kept. ``tracker_safe_rate`` is the imagined safe share of the
+    unperturbed runs (NaN without a share of 0).
     """
     spec, T = model_env.safety_spec, model_env.horizon
     tracker = tracker.to(model_env.device)
@@ -407,7 +416,9 @@ def imagined_labels(model_env: SDEModelEnv, tracker: TrajectoryTracker, config: 
             actor = _PerturbedTracker(tracker, float(sigma) * half, generator)
             tracker.restart()
             traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
-            states.append(torch.cat(actor.states)), labels.append(torch.cat(actor.labels))
+            kept = slice(None) if config.imagined_runs == "all" else traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0
+            run_states, run_labels = torch.stack(actor.states, 1)[kept], torch.stack(actor.labels, 1)[kept]   # (runs, T, .)
+            states.append(run_states.reshape(-1, run_states.shape[-1])), labels.append(run_labels.reshape(-1, run_labels.shape[-1]))
             if sigma == 0:
                 tracker_safe.append(_safe_share(traj))
     return torch.cat(states), torch.cat(labels), tracker_safe[0] if tracker_safe else float("nan")
