@@ -176,6 +176,7 @@ def test_with_real_distillation_the_tracker_collects_the_next_batches_and_the_po
     resumed.load_state_dict(saved)
     assert again.armed and resumed.armed_share == 0.1 and resumed.shares_left == []
     assert torch.equal(resumed.labelled[0][0], tracked["observation"].transpose(0, 1).reshape(-1, 2))  # recorded step by step
+    assert torch.equal(resumed.labelled[0][2], torch.arange(real.horizon).repeat_interleave(8))
     with pytest.raises(ValueError, match="exactly when"):
         stepper(None)
 
@@ -268,6 +269,33 @@ def test_refitted_gains_label_the_imagined_runs_and_the_dagger_rounds_at_the_fit
     out = loop.step(None, real.rollout(real.horizon, collection, break_when_any_done=False))
     assert len(solved) == 1 and solved[0] is not collected_by and torch.allclose(solved[0].gains, collected_by.gains)  # the known model: same gains
     assert out["guide/labelled_states"] > out["guide/real_labelled_states"] + 50 * real.horizon and 0 < out["guide/dagger_kept_share"] <= 1
-    for bad, match in ((dict(fit_gains="refitted"), "needs algo.guide.distil_on"), (dict(fit_gains="new"), "fit_gains='new' is unknown")):
+    for bad, match in ((dict(fit_gains="refitted"), "needs algo.guide.distil_on"), (dict(fit_gains="new"), "fit_gains='new' is unknown"),
+                       (dict(distil_on="real", relabel_real=True), "needs algo.guide.fit_gains=refitted")):
         with pytest.raises(ValueError, match=match):
             GuideConfig(**bad)
+
+
+def test_relabel_real_labels_the_tracked_states_by_the_refitted_tracker_at_their_steps(monkeypatch):
+    import dataclasses
+
+    import sbrl.trainers.soft_barrier_stepper as stepper_module
+
+    guide = GuideConfig(**dict(SMALL, iterations=[0], distil_on="real", label_noise=[0.0], fit_gains="refitted", relabel_real=True))
+    real, known, policy, stepper = guided_loop(guide)
+    original, other, fitted = stepper_module.track_plan, [], []
+
+    def stiffer(model_env, config, states, actions):  # a refitted tracker that differs from the collecting one
+        other.append(original(model_env, dataclasses.replace(config, state_weights=[50.0, 50.0]), states, actions))
+        return other[-1]
+
+    monkeypatch.setattr(stepper_module, "track_plan", stiffer)
+    monkeypatch.setattr(stepper_module, "imitate_tracker", lambda env, pol, tracker, states, labels, *rest: fitted.append((states, labels)) or {})
+    collection = GuidedCollectionPolicy(policy)
+    loop = stepper(collection)
+    loop.step(None, None)
+    tracked = real.rollout(real.horizon, collection, break_when_any_done=False)
+    loop.step(None, tracked)
+    (states, labels), = fitted
+    steps = torch.arange(real.horizon).repeat_interleave(8)                  # recorded step by step, 8 envs each
+    assert torch.equal(states, tracked["observation"].transpose(0, 1).reshape(-1, 2))
+    assert torch.allclose(labels, other[0].act(steps, states)) and not torch.allclose(labels, tracked["action"].transpose(0, 1).reshape(-1, 1))

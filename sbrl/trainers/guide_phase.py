@@ -104,7 +104,10 @@ class GuideConfig:
         fit_gains: with ``distil_on="real"`` or ``"both"``, the tracker that labels the imagined
             runs and the DAgger rounds at the fit: ``"plan"`` (the default), the one that collected;
             ``"refitted"``, its gains solved again along the same plan through the model as
-            refitted by then (the real labels stay those recorded).
+            refitted by then (the real labels stay those recorded, unless ``relabel_real``).
+        relabel_real: with ``fit_gains="refitted"``, the real states are labelled again too, by
+            the refitted tracker at the steps they were visited, so that the labels of both come
+            from one tracker (``False``, the default: the collecting tracker's).
         imagined_runs: with ``distil_on="both"``, which of the tracker's imagined runs label states:
             ``"all"`` (the default) or ``"safe"``, those that stay out of Su. The tracker's real runs
             were safe where its imagined ones are not, so those are the model's errors; on
@@ -143,6 +146,7 @@ class GuideConfig:
     distil_on: str = "imagined"
     fit_gains: str = "plan"
     imagined_runs: str = "all"
+    relabel_real: bool = False
     replans: int = 0
     replan_above: float = 0.1
 
@@ -182,6 +186,9 @@ class GuideConfig:
             raise ValueError(f"algo.guide.imagined_runs={self.imagined_runs!r} is unknown; choose all or safe.")
         if self.fit_gains not in ("plan", "refitted"):
             raise ValueError(f"algo.guide.fit_gains={self.fit_gains!r} is unknown; choose plan or refitted.")
+        if self.relabel_real and self.fit_gains != "refitted":
+            raise ValueError("algo.guide.relabel_real=true labels the real states by the refitted tracker; it needs "
+                             "algo.guide.fit_gains=refitted.")
         if self.fit_gains == "refitted" and not self.tracks_real:
             raise ValueError("algo.guide.fit_gains=refitted needs algo.guide.distil_on=real or both (the model is refitted on the tracker's "
                              "real runs); set fit_gains=plan.")
@@ -519,7 +526,7 @@ class GuidedCollectionPolicy(TensorDictModuleBase):
     Armed (:meth:`arm`), it acts as ``tracker`` at each env's ``step_count``, its action perturbed
     by N(0, sigma^2) per coordinate (torch's global generator, which the collector reseeds per
     batch) and clipped to the tracker's bounds, and it records every (observation, unperturbed
-    action) pair; :meth:`take` returns and clears them. Disarmed, it is ``policy``. The guided phase
+    action, step) triple; :meth:`take` returns and clears them. Disarmed, it is ``policy``. The guided phase
     with ``algo.guide.distil_on="real"`` (or ``"both"``) arms it for the batches after a plan.
 
     Args:
@@ -545,7 +552,7 @@ class GuidedCollectionPolicy(TensorDictModuleBase):
         self.in_keys = list(dict.fromkeys([*policy.in_keys, "step_count"]))
         self.out_keys = list(policy.out_keys)
         self.tracker, self.sigma = None, 0.0
-        self._states, self._labels = [], []
+        self._states, self._labels, self._steps = [], [], []
 
     @property
     def armed(self) -> bool:
@@ -561,13 +568,13 @@ class GuidedCollectionPolicy(TensorDictModuleBase):
         """Act as the wrapped policy again."""
         self.tracker = None
 
-    def take(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The (observation, unperturbed tracker action) pairs recorded since the last call, as ``(n, d)`` and ``(n, m)``; clears them."""
+    def take(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The (observation, unperturbed tracker action, step) triples recorded since the last call, as ``(n, d)``, ``(n, m)`` and ``(n,)``; clears them."""
         if not self._states:
             raise RuntimeError("no labelled state was recorded: arm() the policy and collect a batch first.")
-        states, labels = torch.cat(self._states), torch.cat(self._labels)
-        self._states, self._labels = [], []
-        return states, labels
+        states, labels, steps = torch.cat(self._states), torch.cat(self._labels), torch.cat(self._steps)
+        self._states, self._labels, self._steps = [], [], []
+        return states, labels, steps
 
     def forward(self, tensordict):
         if self.tracker is None:
@@ -580,5 +587,6 @@ class GuidedCollectionPolicy(TensorDictModuleBase):
         action = (label + sigma * torch.randn(label.shape, dtype=label.dtype, device=label.device)).clamp(tracker.low, tracker.high)
         self._states.append(observation.reshape(-1, observation.shape[-1]).detach().clone())
         self._labels.append(label.reshape(-1, label.shape[-1]).detach().clone())
+        self._steps.append(steps.reshape(-1).detach().clone())
         tensordict.set("action", action)
         return tensordict

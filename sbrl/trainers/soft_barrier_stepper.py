@@ -270,7 +270,7 @@ class SoftBarrierStepper(OptimizationStepper):
         self.last_plan = None
         self.tracker = None  # the tracker collecting real batches (distil_on="real")
         self.shares_left = []  # its perturbations (shares of the action half-range) for the batches still to come
-        self.labelled = []  # the (states, labels) of its batches collected so far
+        self.labelled = []  # the (states, labels, steps) of its batches collected so far
         self.armed_share = None  # the perturbation of the batch it collects next
         self.replans_done = 0  # plans dropped because their tracker's batch was unsafe (guide.replans)
         if iterations is not None:
@@ -368,10 +368,13 @@ class SoftBarrierStepper(OptimizationStepper):
             else:
                 self.labelled.append(labelled)
             if self.labelled and (not self.shares_left or last):
-                states, labels = (torch.cat(parts).to(self.model_env.device) for parts in zip(*self.labelled))
+                states, labels, steps = (torch.cat(parts).to(self.model_env.device) for parts in zip(*self.labelled))
                 metrics["guide/real_labelled_states"] = states.shape[0]
                 if self.guide.fit_gains == "refitted":  # the same plan, its gains through the model refitted on the tracker's runs
                     self.tracker = self.clock.timed("guide", track_plan, self.model_env, self.guide, *self.last_plan)
+                    if self.guide.relabel_real:
+                        with torch.no_grad():
+                            labels = self.tracker.to(states.device).act(steps, states)
                 if self.guide.distil_on == "both":  # the tracker on imagined runs through the model refitted on its real ones
                     more, more_labels, metrics["guide/tracker_imagined_safe_rate"] = self.clock.timed(
                         "guide", imagined_labels, self.model_env, self.tracker, self.guide, generator)
@@ -469,6 +472,9 @@ class SoftBarrierStepper(OptimizationStepper):
                                  "resume with the configuration it was written with.")
             self.tracker = TrajectoryTracker.from_buffers(tracking["tracker"])
             self.shares_left = list(tracking["shares_left"])
+            if tracking["labelled"] and len(tracking["labelled"]) != 3:
+                raise ValueError("the checkpoint's tracked labels have no steps (written by an older sbrl); "
+                                 "finish the run with that version or start in a new directory.")
             self.labelled = [tuple(tracking["labelled"])] if tracking["labelled"] else []
         self._arm_collection()
         for name in self._STATEFUL:
