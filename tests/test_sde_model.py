@@ -282,6 +282,22 @@ def test_loss_is_the_exact_gaussian_nll_and_keys_are_configurable():
     assert all(p.grad is not None for p in sde.drift_net.parameters())
 
 
+def test_beta_one_gives_the_mean_the_squared_errors_gradient_and_keeps_the_held_out_score_plain():
+    torch.manual_seed(0)
+    sde = NeuralSDE(3, 2, hidden=8, depth=1)
+    data = TensorDict({"observation": torch.randn(32, 3), "action": torch.randn(32, 2), ("next", "observation"): torch.randn(32, 3)}, [32])
+    mean, _ = sde.transition(data["observation"], data["action"], 0.05)
+    mse_grads = torch.autograd.grad((0.5 * (data["next", "observation"] - mean) ** 2).sum(-1).mean(), list(sde.drift_net.parameters()))
+    beta_grads = torch.autograd.grad(SDEModelLoss(sde, dt=0.05, beta=1.0)(data)["loss_model_nll"], list(sde.drift_net.parameters()))
+    plain_grads = torch.autograd.grad(SDEModelLoss(sde, dt=0.05)(data)["loss_model_nll"], list(sde.drift_net.parameters()))
+    for got, expected, plain in zip(beta_grads, mse_grads, plain_grads):
+        torch.testing.assert_close(got, expected)                        # the predicted std cancels from the mean's gradient
+        assert not torch.allclose(plain, expected)                        # where the plain NLL scales it by 1 / std^2
+    torch.testing.assert_close(SDEModelLoss(sde, dt=0.05, beta=0.5).nll(data), SDEModelLoss(sde, dt=0.05).nll(data))
+    with pytest.raises(ValueError, match="beta=2"):
+        SDEModelLoss(sde, dt=0.05, beta=2)
+
+
 # -- bad input -----------------------------------------------------------------------------------
 def test_bad_inputs_name_the_key_or_shape():
     sde = NeuralSDE(2, 1, hidden=8, depth=1)

@@ -29,6 +29,15 @@ class SDEModelLoss(KeyedInputs, LossModule):
     Keys (configurable with :meth:`set_keys`): ``observation``, ``action``,
     ``next_observation`` (default ``("next", "observation")``).
 
+    With ``beta > 0`` the training loss is the beta-NLL of Seitzer et al. (ICLR 2022): each
+    coordinate's NLL weighted by its predicted variance to the power ``beta``, the weight held
+    fixed in the gradient. The plain NLL scales the mean's gradient by ``1 / g^2``, so where the
+    model is wrong it can widen ``g`` instead of moving its mean, and the mean there stops
+    learning; ``beta = 1`` gives the mean the squared error's gradient. On cartpole's swing (the
+    learned model after nine batches) the plain NLL left a one-step error of 0.72 in x_dot where
+    the real system has no noise on x_dot at all, with a predicted std of 0.88 there against 0.002
+    at rest (README). :meth:`nll` (the held-out score) stays the plain NLL.
+
     Returns a tensordict with ``loss_model_nll`` and detached diagnostics ``model_mse`` (one-step
     mean squared error of the mean prediction) and ``model_pred_std`` (mean predicted step std).
 
@@ -42,6 +51,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
         sde (NeuralSDE): the model (or a ``NeuralSDEEnsemble``).
         dt (float): the control interval of the transitions.
         bootstrap (bool): the members' bootstrap weights (ensembles only). Default ``True``.
+        beta (float): the beta-NLL's power, in [0, 1]. Default 0 (the plain NLL).
 
     Example:
         >>> from sbrl.modules import NeuralSDE
@@ -75,7 +85,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    def __init__(self, sde: NeuralSDE, dt: float, bootstrap: bool = True):
+    def __init__(self, sde: NeuralSDE, dt: float, bootstrap: bool = True, beta: float = 0.0):
         super().__init__()
         self._set_in_keys()
         if not isinstance(sde, NeuralSDE):
@@ -83,9 +93,12 @@ class SDEModelLoss(KeyedInputs, LossModule):
         self.sde = sde
         self.dt = check_positive_float("dt", dt)
         self.bootstrap = bool(bootstrap)
+        if not (isinstance(beta, (int, float)) and 0 <= beta <= 1):
+            raise ValueError(f"beta={beta!r} is invalid: expected a number in [0, 1] (0: the plain NLL, 0.5: the usual beta-NLL).")
+        self.beta = float(beta)
 
 
-    def _terms(self, tensordict: TensorDictBase):
+    def _terms(self, tensordict: TensorDictBase, beta: float = 0.0):
         state, action, next_state = (self.get_input(tensordict, k) for k in ("observation", "action", "next_observation"))
         d = self.sde.state_dim
         for name, value in (("observation", state), ("next_observation", next_state)):
@@ -99,7 +112,8 @@ class SDEModelLoss(KeyedInputs, LossModule):
             unit = self.sde.diffusion_scale * math.sqrt(self.dt)
             nll = 0.5 * (((next_state - mean) / unit) ** 2).sum(-1)
         else:
-            nll = gaussian_nll(next_state, mean, std).sum(-1)
+            nll = gaussian_nll(next_state, mean, std)
+            nll = (nll if beta == 0 else nll * std.detach() ** (2 * beta)).sum(-1)
         return nll, mean, std, next_state                       # nll (E, *batch) for an ensemble
 
     def _training_nll(self, nll: torch.Tensor) -> torch.Tensor:
@@ -117,7 +131,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
         return nll.mean(0) if isinstance(self.sde, NeuralSDEEnsemble) else nll
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        nll, mean, std, next_state = self._terms(tensordict)
+        nll, mean, std, next_state = self._terms(tensordict, self.beta)
         return TensorDict(
             {
                 "loss_model_nll": self._training_nll(nll),

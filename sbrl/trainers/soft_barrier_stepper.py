@@ -63,6 +63,8 @@ class PhaseSizes:
             got worse with it (the README's experiments).
         model_heldout_share: share of the replayed transitions held out of the model's fit for
             early stopping (:func:`~sbrl.trainers.model_phase.fit_model`; 0: none, every step runs).
+        model_nll_beta: the model loss's beta-NLL power (:class:`~sbrl.objectives.SDEModelLoss`'s
+            ``beta``; 0, the default: the plain NLL).
         model_patience: held-out measurements (every 25 steps) without improvement before the fit stops.
         model_member_sampling: ``"trajectory"`` or ``"step"``: how imagined rollouts draw an
             ensemble member (``algo.networks.model_members`` > 1; :class:`~sbrl.envs.SDEModelEnv`).
@@ -99,6 +101,7 @@ class PhaseSizes:
     model_normalization: str = "data"
     model_heldout_share: float = 0.0
     model_patience: int = 4
+    model_nll_beta: float = 0.0
     model_member_sampling: str = "trajectory"
     model_pessimistic: bool = False
     barrier_steps: int = 200
@@ -124,6 +127,8 @@ class PhaseSizes:
         check_fraction("model_lr_decay", self.model_lr_decay)
         if not (isinstance(self.model_heldout_share, (int, float)) and 0 <= self.model_heldout_share < 1):
             raise ValueError(f"model_heldout_share={self.model_heldout_share!r} is invalid: expected a number in [0, 1) (0: no early stopping).")
+        if not (isinstance(self.model_nll_beta, (int, float)) and 0 <= self.model_nll_beta <= 1):
+            raise ValueError(f"model_nll_beta={self.model_nll_beta!r} is invalid: expected a number in [0, 1] (0: the plain NLL).")
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
             raise ValueError(f"model_region_margin={self.model_region_margin!r} is invalid: expected a number >= 0.")
         for name, choices in (
