@@ -424,8 +424,8 @@ def imagined_labels(model_env: SDEModelEnv, tracker: TrajectoryTracker, config: 
             tracker.restart()
             traj = model_env.imagine(TensorDictModule(actor, ["observation"], ["action"]), spec.sample_initial(config.episodes, model_env.rng), T)
             kept = slice(None) if config.imagined_runs == "all" else traj.get(("next", "cost")).squeeze(-1).amax(-1) == 0
-            run_states, run_labels = torch.stack(actor.states, 1)[kept], torch.stack(actor.labels, 1)[kept]   # (runs, T, .)
-            states.append(run_states.reshape(-1, run_states.shape[-1])), labels.append(run_labels.reshape(-1, run_labels.shape[-1]))
+            step_states, step_labels = torch.stack(actor.states)[:, kept], torch.stack(actor.labels)[:, kept]   # (T, runs, .), step by step
+            states.append(step_states.reshape(-1, step_states.shape[-1])), labels.append(step_labels.reshape(-1, step_labels.shape[-1]))
             if sigma == 0:
                 tracker_safe.append(_safe_share(traj))
     return torch.cat(states), torch.cat(labels), tracker_safe[0] if tracker_safe else float("nan")
