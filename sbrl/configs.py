@@ -168,6 +168,9 @@ class SoftBarrierNetworks:
     # model drift's prior, the networks learn the rest (NeuralSDE's drift_prior), and the model env
     # projects its states as the system does (the unit quaternion; SDEModelEnv's project); false: all learned
     model_kinematics: bool = False
+    # true: the model's networks read sin and cos of the system's angles (ControlSystem.angle_coordinates,
+    # cartpole's theta) in place of the raw angle, so the model is periodic in them (NeuralSDE's angles)
+    model_angle_features: bool = False
     barrier_hidden: int = 64
     barrier_depth: int = 3
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier

@@ -35,6 +35,7 @@ class Cartpole(ControlSystem):
     """
 
     name = "cartpole"
+    angle_coordinates = (1,)  # theta
 
     def __init__(
         self,

@@ -46,6 +46,9 @@ class ControlSystem(nn.Module):
     """
 
     name: str = "system"
+    #: the state coordinates that are angles: the physics is 2 pi-periodic in them (a learned model
+    #: can read their sin and cos, :class:`~sbrl.modules.NeuralSDE`'s ``angles``); none by default
+    angle_coordinates: tuple[int, ...] = ()
 
     def __init__(
         self,

@@ -82,11 +82,12 @@ class NeuralSDEEnsemble(NeuralSDE):
         hidden, depth = kwargs.get("hidden", 128), kwargs.get("depth", 3)
         activation = kwargs.get("activation", nn.SiLU)
         out = state_dim * (1 + action_dim) if self.control_affine else state_dim
-        drift_in = state_dim if self.control_affine else state_dim + action_dim
+        features = self.state_features
+        drift_in = features if self.control_affine else features + action_dim
         self.drift_net = ensemble_mlp(members, drift_in, out, hidden, depth, activation)
-        self.drift_skip = EnsembleLinear(members, state_dim + action_dim, state_dim)
+        self.drift_skip = EnsembleLinear(members, features + action_dim, state_dim)
         self.diffusion_net = ensemble_mlp(
-            members, state_dim, state_dim, kwargs.get("diffusion_hidden", 64), kwargs.get("diffusion_depth", 2), activation
+            members, features, state_dim, kwargs.get("diffusion_hidden", 64), kwargs.get("diffusion_depth", 2), activation
         )
         self._index: torch.Tensor | None = None
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torchsde
@@ -15,6 +16,17 @@ from sbrl.modules.brownian import GridBrownian
 from sbrl.modules.normalizer import Normalizer
 
 SOLVERS = ("euler", "milstein")
+
+
+def check_angles(angles, state_dim: int) -> tuple[int, ...]:
+    """``angles`` as a tuple of distinct state indices in ``[0, state_dim)``, or a ``ValueError`` that names them."""
+    try:
+        out = tuple(int(i) for i in angles)
+    except TypeError:
+        raise TypeError(f"angles must be a sequence of state indices, got {angles!r}.") from None
+    if len(set(out)) != len(out) or any(not 0 <= i < state_dim for i in out) or any(i != a for i, a in zip(out, angles)):
+        raise ValueError(f"angles={list(angles)!r} is invalid: expected distinct integer state indices in [0, {state_dim}).")
+    return out
 SDE_INTERFACE = ("drift", "diffusion", "state_dim", "action_dim")
 
 
@@ -113,6 +125,12 @@ class NeuralSDE(nn.Module):
             scale is fitted on what the prior leaves of the data's velocities. The prior reads the
             raw state, so neither clamp touches it. It is not a submodule: checkpoints hold only
             the networks, and a loaded model needs the same prior. ``None``: no prior. Default ``None``.
+        angles (sequence of int): the state coordinates that are angles (a system's
+            :attr:`~sbrl.envs.ControlSystem.angle_coordinates`; cartpole's theta). The networks read
+            ``sin`` and ``cos`` of the raw angle in place of its normalised value, so the model is
+            periodic in them as the physics is: what it learns at ``theta`` holds at ``theta - 2 pi``,
+            where a pole that swings round arrives, and neither clamp bounds them. The drift prior
+            still reads the raw state. Default ``()`` (none).
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
@@ -121,6 +139,10 @@ class NeuralSDE(nn.Module):
         torch.Size([5, 2])
         >>> mean, std = sde.transition(s, a, dt=0.1)
         >>> bool((std > 0).all())
+        True
+        >>> periodic = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1, angles=(1,))
+        >>> turn = torch.tensor([[0.0, 2 * math.pi]])
+        >>> torch.allclose(periodic.drift(s[:1], a[:1]), periodic.drift(s[:1] + turn, a[:1]), atol=1e-5)
         True
     """
 
@@ -141,6 +163,7 @@ class NeuralSDE(nn.Module):
         control_affine: bool = True,
         input_clip: float | None = 6.0,
         drift_prior=None,
+        angles: Sequence[int] = (),
     ):
         super().__init__()
         if drift_prior is not None and not callable(drift_prior):
@@ -155,6 +178,12 @@ class NeuralSDE(nn.Module):
         check_positive_int("diffusion_depth", diffusion_depth, allow_zero=True)
         self.diffusion_floor = check_positive_float("diffusion_floor", diffusion_floor)
         self.deterministic = bool(deterministic)
+        self.angles = check_angles(angles, state_dim)
+        mask = torch.zeros(state_dim, dtype=torch.bool)
+        mask[list(self.angles)] = True
+        # not persistent: the constructor sets it, so checkpoints keep their keys
+        self.register_buffer("_angle_mask", mask, persistent=False)
+        self.state_features = state_dim + len(self.angles)  # what the networks read of the state
         self.state_norm = Normalizer(state_dim)
         self.action_norm = Normalizer(action_dim)
         self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
@@ -167,23 +196,23 @@ class NeuralSDE(nn.Module):
         if self.control_affine:
             # f(s, a) = f0(s) + G(s) a: one MLP of s gives f0 and the d x m input matrix G.
             self.drift_net = MLP(
-                in_features=state_dim,
+                in_features=self.state_features,
                 out_features=state_dim * (1 + action_dim),
                 num_cells=[hidden] * depth,
                 activation_class=activation,
             )
         else:
             self.drift_net = MLP(
-                in_features=state_dim + action_dim,
+                in_features=self.state_features + action_dim,
                 out_features=state_dim,
                 num_cells=[hidden] * depth,
                 activation_class=activation,
             )
         # A linear skip path on the normalised (s, a): the dominant linear terms (r_dot = v, say) are
         # then fitted exactly instead of approximated by the MLP.
-        self.drift_skip = nn.Linear(state_dim + action_dim, state_dim)
+        self.drift_skip = nn.Linear(self.state_features + action_dim, state_dim)
         self.diffusion_net = MLP(
-            in_features=state_dim,
+            in_features=self.state_features,
             out_features=state_dim,
             num_cells=[diffusion_hidden] * diffusion_depth,
             activation_class=activation,
@@ -258,6 +287,8 @@ class NeuralSDE(nn.Module):
         self.state_norm.fit(self._clamped(states.to(self.clamp_low)))
         ratio = self.state_norm.scale / old_scale                     # x_old = ratio * x_new + shift
         shift = (self.state_norm.mean - old_mean) / old_scale
+        # the angles' inputs are sin and cos of the raw angle, which no normalisation touches
+        ratio, shift = torch.where(self._angle_mask, 1.0, ratio), torch.where(self._angle_mask, 0.0, shift)
         d = self.state_dim
         for layer in self._state_input_layers():
             weight, bias = layer.weight, layer.bias
@@ -287,8 +318,13 @@ class NeuralSDE(nn.Module):
         return torch.maximum(torch.minimum(state, self.clamp_high), self.clamp_low)
 
     def _state_input(self, state: torch.Tensor) -> torch.Tensor:
+        """What the networks read of ``state``: the clamped normalised state, the angles as ``sin`` there and ``cos`` appended."""
         s = self.state_norm(self._clamped(state))
-        return s if self.input_clip is None else s.clamp(-self.input_clip, self.input_clip)
+        if self.input_clip is not None:
+            s = s.clamp(-self.input_clip, self.input_clip)
+        if not self.angles:
+            return s
+        return torch.cat((torch.where(self._angle_mask, torch.sin(state), s), torch.cos(state[..., list(self.angles)])), dim=-1)
 
     def _prior(self, state: torch.Tensor) -> torch.Tensor | float:
         """The drift prior at the raw ``state`` (0 without one)."""

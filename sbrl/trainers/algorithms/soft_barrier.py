@@ -171,7 +171,7 @@ class SoftBarrierAlgorithm:
                 "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
             )
         for key, value in algo.networks.items():
-            if key not in ("barrier_pin_unsafe", "model_input_clip", "model_kinematics", "policy_features", "policy_init"):
+            if key not in ("barrier_pin_unsafe", "model_angle_features", "model_input_clip", "model_kinematics", "policy_features", "policy_init"):
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
@@ -224,6 +224,13 @@ class SoftBarrierAlgorithm:
                         "(ControlSystem.kinematics returns None); set it to false, or define kinematics on the system."
                     )
                 sizes_of["drift_prior"] = system.kinematics
+            if net.model_angle_features:
+                if not system.angle_coordinates:
+                    raise ValueError(
+                        f"algo.networks.model_angle_features=true, but the system {system.name!r} has no angle coordinates "
+                        "(ControlSystem.angle_coordinates is empty); set it to false, or name the angles on the system."
+                    )
+                sizes_of["angles"] = system.angle_coordinates
             if net.model_members == 1:
                 sde = NeuralSDE(system.state_dim, system.action_dim, **sizes_of).to(device)
             else:
