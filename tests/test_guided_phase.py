@@ -69,12 +69,23 @@ def test_plan_through_model_checks_the_tracker_weights_against_the_system():
         (dict(push_share=2.0), "push_share"),
         (dict(fit_steps=0), "fit_steps"),
         (dict(hold_within=0.0), "hold_within"),
+        (dict(hold_within=0.05, hold_start="last"), "hold_start='last' is unknown"),
         (dict(imagined_runs="unsafe"), "imagined_runs='unsafe' is unknown"),
     ],
 )
 def test_bad_guide_configs_are_rejected_with_the_value(bad, match):
     with pytest.raises(ValueError, match=match):
         GuideConfig(**bad)
+
+
+def test_hold_start_first_holds_a_plan_that_leaves_the_rest_point_from_its_first_arrival():
+    known = KnownModelEnv.from_env(make("cartpole"), batch_size=None, seed=0)
+    states, actions = torch.zeros(101, 4, dtype=torch.float64), torch.zeros(100, 1, dtype=torch.float64)
+    states[:3, 1] = torch.tensor([-0.55, -0.3, -0.1])
+    states[40:80, 1] = torch.linspace(-0.5, -2.4, 40, dtype=torch.float64)                    # near upright (0.05 pi) from step 2, away from 40 to 79
+    holds = {start: track_plan(known, GuideConfig(hold_within=0.05, hold_start=start), states, actions).hold_from
+             for start in ("settled", "first")}
+    assert holds == {"settled": 80, "first": 2}
 
 
 def test_with_hold_within_the_tracker_rests_where_the_plan_settles_and_every_tracker_of_the_plan_holds_alike():

@@ -79,6 +79,12 @@ def test_the_equilibrium_is_the_cartpoles_upright_rest_and_the_held_plan_rests_t
     unsettled = states.clone()
     unsettled[:, 1] = torch.linspace(1.0, 0.0, 6, dtype=F64)                              # still swinging at every step
     assert hold_plan(step, unsettled, torch.ones(5, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0])[2] is None
+    returning = torch.zeros(9, 4, dtype=F64)
+    returning[:, 1] = torch.tensor([1.0, 0.5, 0.01, 0.0, 0.6, 1.0, 0.3, 0.01, 0.0])    # upright at step 2, away, back at step 7
+    settled, _, k_settled = hold_plan(step, returning, torch.ones(8, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0])
+    first, _, k_first = hold_plan(step, returning, torch.ones(8, 1, dtype=F64), 0.05, [3.0, torch.pi, 5.0, 5.0], [-20.0], [20.0], first=True)
+    assert (k_settled, k_first) == (7, 2)
+    assert torch.equal(settled[4:6], returning[4:6]) and float(first[2:].abs().max()) < 1e-6   # only "first" drops the excursion
 
 
 def test_a_held_tracker_uses_the_stationary_lqr_at_the_rest_point_and_keeps_it_past_the_plans_end():

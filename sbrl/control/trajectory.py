@@ -105,7 +105,9 @@ def step_equilibrium(step: StepFn, state, action, iterations: int = 50, pull: fl
     return s, a
 
 
-def hold_plan(step: StepFn, states, actions, within: float, scale, action_low, action_high) -> tuple[torch.Tensor, torch.Tensor, int | None]:
+def hold_plan(
+    step: StepFn, states, actions, within: float, scale, action_low, action_high, first: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, int | None]:
     """The plan with its settled tail replaced by ``step``'s equilibrium where it settles: ``(states, actions, hold_from)``.
 
     The settle point is the plan's slowest step in its second half (the smallest largest change
@@ -118,12 +120,21 @@ def hold_plan(step: StepFn, states, actions, within: float, scale, action_low, a
     plan does not settle) or ``a*`` is out of the bounds, the plan comes back as it is, with
     ``hold_from`` ``None``.
 
+    ``first=True`` holds from the plan's first step within ``within * scale`` of ``s*`` instead:
+    a plan that reaches the rest point, leaves it and comes back (a model's artefact: the same
+    states ask for two different actions, which a state-only policy cannot imitate) is held from
+    its first arrival.
+
     Example:
         >>> step = lambda s, a: s + 0.1 * a                         # at rest with a = 0
         >>> states = torch.tensor([[1.0], [0.5], [0.0], [0.0], [0.3]])   # settles, then drifts off
         >>> held, acts, k = hold_plan(step, states, torch.tensor([[-5.0], [-5.0], [0.0], [3.0]]), 0.05, [1.0], [-9.0], [9.0])
         >>> k, held.squeeze(-1).tolist(), acts.squeeze(-1).tolist()
         (2, [1.0, 0.5, 0.0, 0.0, 0.0], [-5.0, -5.0, 0.0, 0.0])
+        >>> away = torch.tensor([[1.0], [0.0], [0.5], [0.0], [0.0], [0.0]])   # arrives, leaves, comes back
+        >>> moves = torch.tensor([[-10.0], [5.0], [-5.0], [0.0], [0.0]])
+        >>> [hold_plan(step, away, moves, 0.05, [1.0], [-9.0], [9.0], first=f)[2] for f in (False, True)]
+        [3, 1]
     """
     states, actions = torch.as_tensor(states, dtype=torch.float64), torch.as_tensor(actions, dtype=torch.float64)
     within = check_positive_float("within", within)
@@ -139,6 +150,8 @@ def hold_plan(step: StepFn, states, actions, within: float, scale, action_low, a
     k = settle
     while k > 0 and bool(near[k - 1]):
         k -= 1
+    if first:
+        k = int(near.nonzero()[0])
     states, actions = states.clone(), actions.clone()
     states[k:], actions[k:] = s_eq, a_eq
     return states, actions, k

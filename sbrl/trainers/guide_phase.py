@@ -61,6 +61,12 @@ class GuideConfig:
             (:func:`~sbrl.control.trajectory.hold_plan`): a time-invariant law at the rest point,
             which a state-only policy can imitate, in place of the plan's own tail, which ends
             with the horizon (``None``, the default: the tracker follows the plan to its end).
+        hold_start: with ``hold_within``, where the hold starts: ``"settled"`` (the default), at the
+            first step of the settled stretch that ends at the settle point; ``"first"``, at the
+            plan's first step near the equilibrium, so that a plan that reaches the rest point,
+            leaves it and comes back is held from its first arrival (on cartpole, seed 0, the
+            learned model's plan was upright at steps 35-55, swung out to theta -2.4 and came
+            back at step 80; the policy that imitated it balanced in 25% of real runs).
         action_weights: the tracker's R diagonal (``None``: 1 / half-range^2 of the actions).
         label_noise: the perturbations' standard deviations, as shares of the action half-range,
             one set of ``episodes`` imagined runs each.
@@ -132,6 +138,7 @@ class GuideConfig:
     state_weights: Optional[list] = None
     action_weights: Optional[list] = None
     hold_within: Optional[float] = None
+    hold_start: str = "settled"
     label_noise: list = field(default_factory=lambda: [0.0, 0.05, 0.1, 0.2])
     smoothing: float = 0.05
     model_noise: bool = True
@@ -171,6 +178,8 @@ class GuideConfig:
             raise ValueError(f"algo.guide.bounded_states={list(self.bounded_states)!r} is invalid: expected state indices >= 0, or null (all).")
         if self.hold_within is not None:
             check_positive_float("algo.guide.hold_within", self.hold_within)
+        if self.hold_start not in ("settled", "first"):
+            raise ValueError(f"algo.guide.hold_start={self.hold_start!r} is unknown; choose settled or first.")
         if not (isinstance(self.replans, int) and self.replans >= 0):
             raise ValueError(f"algo.guide.replans={self.replans!r} is invalid: expected an integer >= 0 (0: never replan).")
         if self.replans and not self.tracks_real:
@@ -314,7 +323,8 @@ def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor
     hold_from = None
     if config.hold_within is not None:
         box_low, box_high = (v.double().cpu() for v in model_env.safety_spec.state_box())
-        states, actions, hold_from = hold_plan(step, states, actions, config.hold_within, (box_high - box_low) / 2, low, high)
+        states, actions, hold_from = hold_plan(step, states, actions, config.hold_within, (box_high - box_low) / 2, low, high,
+                                                   first=config.hold_start == "first")
     return TrajectoryTracker(step, states, actions, *_tracker_weights(model_env, config), low, high, hold_from=hold_from)
 
 
