@@ -251,6 +251,9 @@ def test_the_learned_cartpole_swing_preset_composes_into_a_valid_distillation_on
     guide = guide_config(cfg.algo)
     assert guide.distil_on == "both" and guide.tracks_real and guide.replans == 2 and guide.iterations == [0] and cfg.algo.model == "learned"
     assert cfg.env.iterations == len(guide.label_noise) + 1 and cfg.selection.rule == "last"
+    # the settings that balanced seeds 0, 1 and 2 (README): one tracker's labels, held from the plan's first arrival
+    assert (guide.hold_within, guide.hold_start, guide.fit_gains, guide.relabel_real, guide.imagined_runs) == (0.1, "first", "refitted", True, "safe")
+    assert cfg.algo.loop.model_nll_beta == 0.5
     SoftBarrierAlgorithm.check(cfg)
 
 
