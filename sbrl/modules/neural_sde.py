@@ -17,6 +17,8 @@ from sbrl.modules.normalizer import Normalizer
 
 SOLVERS = ("euler", "milstein")
 
+SDE_INTERFACE = ("drift", "diffusion", "state_dim", "action_dim")
+
 
 def check_angles(angles, state_dim: int) -> tuple[int, ...]:
     """``angles`` as a tuple of distinct state indices in ``[0, state_dim)``, or a ``ValueError`` that names them."""
@@ -27,7 +29,6 @@ def check_angles(angles, state_dim: int) -> tuple[int, ...]:
     if len(set(out)) != len(out) or any(not 0 <= i < state_dim for i in out) or any(i != a for i, a in zip(out, angles)):
         raise ValueError(f"angles={list(angles)!r} is invalid: expected distinct integer state indices in [0, {state_dim}).")
     return out
-SDE_INTERFACE = ("drift", "diffusion", "state_dim", "action_dim")
 
 
 def check_sde_interface(sde) -> None:
