@@ -192,6 +192,27 @@ def test_with_real_distillation_the_tracker_collects_the_next_batches_and_the_po
         stepper(None)
 
 
+def test_with_barrier_rests_the_barrier_trains_only_once_the_policy_is_fitted():
+    real, known, policy, stepper = guided_loop(GuideConfig(**dict(SMALL, iterations=[0], distil_on="real", barrier_rests=True)))
+    collection = GuidedCollectionPolicy(policy)
+    loop = stepper(collection)
+    barrier = loop.barrier_loss.barrier
+    start = [p.detach().clone() for p in barrier.parameters()]
+
+    def unchanged():
+        return all(torch.equal(a, b) for a, b in zip(start, barrier.parameters()))
+
+    planned = loop.step(None, None)                                                  # plans; the tracker collects next
+    tracked = loop.step(None, real.rollout(real.horizon, collection, break_when_any_done=False))
+    assert not any(k.startswith("barrier/") for k in [*planned.keys(), *tracked.keys()]) and unchanged()
+    fitted = loop.step(None, real.rollout(real.horizon, collection, break_when_any_done=False))   # the last share: the fit
+    assert "guide/fit_mse" in fitted.keys() and "barrier/loss" in fitted.keys() and not unchanged()
+    _, _, other, plain = guided_loop(GuideConfig(**dict(SMALL, iterations=[0], distil_on="real")))
+    assert "barrier/loss" in plain(GuidedCollectionPolicy(other)).step(None, None).keys()   # by default it trains from the first iteration
+    with pytest.raises(ValueError, match="barrier_rests=true .* needs algo.guide.distil_on=real or both"):
+        GuideConfig(barrier_rests=True)
+
+
 def test_a_tracked_batch_above_the_unsafe_share_replans_and_the_last_iteration_distils_what_was_collected():
     guide = GuideConfig(**dict(SMALL, iterations=[0], distil_on="real", replans=2, replan_above=0.25))
     real, known, policy, stepper = guided_loop(guide)

@@ -119,6 +119,13 @@ class GuideConfig:
             were safe where its imagined ones are not, so those are the model's errors; on
             cartpole (the learned model, seed 1, ``hold_within=0.05``) the tracker was 26% safe
             in the refitted model's imagination and 100% on the real system (README).
+        barrier_rests: with ``distil_on="real"`` or ``"both"``, the barrier phase rests, as the policy
+            phase does, from the plan until the fit: it would otherwise train on the imagined runs of
+            a policy about to be replaced. On cartpole (the learned model, the barrier pinned to 1 on
+            Su) those runs enter Su, and the loop's barrier went to B = 1 everywhere at the second or
+            third iteration on two seeds in three, and stayed there after the fit (README). The
+            first iteration after the fit trains it from where it is. ``False`` (the default): it
+            trains every iteration.
         replans, replan_above: with ``distil_on="real"`` or ``"both"``, a tracked batch with more than
             ``replan_above`` of its episodes unsafe drops the labels of its plan and plans again,
             at that iteration, through the model just refitted on it (the tracker's own runs), at
@@ -154,6 +161,7 @@ class GuideConfig:
     fit_gains: str = "plan"
     imagined_runs: str = "all"
     relabel_real: bool = False
+    barrier_rests: bool = False
     replans: int = 0
     replan_above: float = 0.1
 
@@ -198,6 +206,9 @@ class GuideConfig:
         if self.relabel_real and self.fit_gains != "refitted":
             raise ValueError("algo.guide.relabel_real=true labels the real states by the refitted tracker; it needs "
                              "algo.guide.fit_gains=refitted.")
+        if self.barrier_rests and not self.tracks_real:
+            raise ValueError("algo.guide.barrier_rests=true rests the barrier while the tracker collects real batches; it needs "
+                             "algo.guide.distil_on=real or both.")
         if self.fit_gains == "refitted" and not self.tracks_real:
             raise ValueError("algo.guide.fit_gains=refitted needs algo.guide.distil_on=real or both (the model is refitted on the tracker's "
                              "real runs); set fit_gains=plan.")

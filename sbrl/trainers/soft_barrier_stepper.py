@@ -404,16 +404,8 @@ class SoftBarrierStepper(OptimizationStepper):
             self.last_plan = (result.plan.states, result.plan.actions)
             metrics.update({f"guide/{k}": v for k, v in result.metrics.items()})
         self._arm_collection()
-        replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None
-        sampler = visited_state_sampler(
-            self.model_env, policy, s.barrier_batch_size, s.state_space_share, s.imagined_episodes,
-            replay_states=replayed, replay_share=s.replay_share,
-        )
-        barrier = self.clock.timed(
-            "barrier", fit_barrier, self.barrier_loss, sampler, s.barrier_steps, optimizer=self.barrier_optimizer, explode_factor=self.explode_factor
-        )
-        metrics.update({f"barrier/{k}": v for k, v in barrier.last.items()})
-        metrics["barrier/loss"] = barrier.loss[-1]
+        if not (self.tracker is not None and self.guide.barrier_rests):  # it rests while a tracker collects in the policy's place
+            self._fit_barrier(policy, metrics)
 
         starts = None
         if s.policy_bootstrap:
@@ -430,6 +422,20 @@ class SoftBarrierStepper(OptimizationStepper):
             metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
         self.iteration += 1
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
+
+    def _fit_barrier(self, policy, metrics: dict) -> None:
+        """The barrier phase: ``barrier_steps`` on states the policy visits in imagination, S and the replay; its numbers into ``metrics``."""
+        s = self.sizes
+        replayed = self.replay_buffer[:].get("observation").to(self.model_env.device) if s.replay_share else None
+        sampler = visited_state_sampler(
+            self.model_env, policy, s.barrier_batch_size, s.state_space_share, s.imagined_episodes,
+            replay_states=replayed, replay_share=s.replay_share,
+        )
+        barrier = self.clock.timed(
+            "barrier", fit_barrier, self.barrier_loss, sampler, s.barrier_steps, optimizer=self.barrier_optimizer, explode_factor=self.explode_factor
+        )
+        metrics.update({f"barrier/{k}": v for k, v in barrier.last.items()})
+        metrics["barrier/loss"] = barrier.loss[-1]
 
     def _arm_collection(self) -> None:
         """Arm the collection policy with the tracker and its next perturbation for the next batch, or disarm it."""
