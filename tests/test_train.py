@@ -254,6 +254,7 @@ def test_the_learned_cartpole_swing_preset_composes_into_a_valid_distillation_on
     # the settings that balanced seeds 0, 1 and 2 (README): one tracker's labels, held from the plan's first arrival
     assert (guide.hold_within, guide.hold_start, guide.fit_gains, guide.relabel_real, guide.imagined_runs) == (0.1, "first", "refitted", True, "safe")
     assert cfg.algo.loop.model_nll_beta == 0.5
+    assert guide.barrier_rests and cfg.algo.networks.barrier_pin_unsafe   # the barrier of the data-only bound
     SoftBarrierAlgorithm.check(cfg)
 
 

@@ -12,14 +12,17 @@
 # tracker is solved again along the plan through the refitted model, and the policy (width 256) is
 # fitted to its forces at the real states (relabelled) and at the states of its safe imagined runs
 # (2,000 per share); no policy phase follows (with the learned model it traded the swing away), and
-# the last policy is the one reported. Seeds 0, 1, 2: 100.0% safe, balanced in 100% of runs, J -57.5 /
-# -139.6 / -138.3, practical bounds 100.0% (Ville and c-martingale 98.5%), all valid, 743 / 764 / 807 s
-# (two runs side by side, 1 thread each; 2026-12-22)
+# the last policy is the one reported. The loop's barrier, pinned to 1 on Su, rests with the policy
+# until the fit and then trains on the fitted policy, for the data-only bound. Seeds 0, 1, 2: 100.0%
+# safe, balanced in 100% of runs, J -57.5 / -139.6 / -138.3, practical bounds 100.0% (Ville and
+# c-martingale 98.5%), data-only bounds 98.4% (no simulator), all valid, 716 / 697 / 833 s (two runs
+# side by side, 1 thread each; 2026-12-22)
 algo:
   init_random_batches: 1
   networks:
     model_kinematics: true
     policy_hidden: 256
+    barrier_pin_unsafe: true
   loop:
     model_steps: 1500
     model_lr_decay: 0.999
@@ -33,6 +36,7 @@ algo:
     fit_gains: refitted
     relabel_real: true
     imagined_runs: safe
+    barrier_rests: true
     label_noise: [0.0, 0.025, 0.05, 0.1, 0.0, 0.025, 0.05, 0.1]
     clearance: 0.6
     action_share: 0.7
