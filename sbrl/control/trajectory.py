@@ -147,11 +147,12 @@ def hold_plan(
     near = ((states - s_eq).abs() / scale).amax(-1) <= within                    # (T + 1,)
     if not bool(near[settle]) or not bool(((a_eq >= low) & (a_eq <= high)).all()):
         return states, actions, None
-    k = settle
-    while k > 0 and bool(near[k - 1]):
-        k -= 1
     if first:
         k = int(near.nonzero()[0])
+    else:
+        k = settle
+        while k > 0 and bool(near[k - 1]):
+            k -= 1
     states, actions = states.clone(), actions.clone()
     states[k:], actions[k:] = s_eq, a_eq
     return states, actions, k

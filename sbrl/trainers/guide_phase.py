@@ -65,8 +65,8 @@ class GuideConfig:
             first step of the settled stretch that ends at the settle point; ``"first"``, at the
             plan's first step near the equilibrium, so that a plan that reaches the rest point,
             leaves it and comes back is held from its first arrival (on cartpole, seed 0, the
-            learned model's plan was upright at steps 35-55, swung out to theta -2.4 and came
-            back at step 80; the policy that imitated it balanced in 25% of real runs).
+            learned model's plan was upright from step 27 to 53, swung out to theta -2.8 and was
+            back by step 80; the policy that imitated it balanced in 25% of real runs).
         action_weights: the tracker's R diagonal (``None``: 1 / half-range^2 of the actions).
         label_noise: the perturbations' standard deviations, as shares of the action half-range,
             one set of ``episodes`` imagined runs each.
@@ -124,8 +124,8 @@ class GuideConfig:
             a policy about to be replaced. On cartpole (the learned model, the barrier pinned to 1 on
             Su) those runs enter Su, and the loop's barrier went to B = 1 everywhere at the second or
             third iteration on two seeds in three, and stayed there after the fit (README). The
-            first iteration after the fit trains it from where it is. ``False`` (the default): it
-            trains every iteration.
+            fit's own iteration then trains it, from where it is, on the fitted policy. ``False``
+            (the default): it trains every iteration.
         replans, replan_above: with ``distil_on="real"`` or ``"both"``, a tracked batch with more than
             ``replan_above`` of its episodes unsafe drops the labels of its plan and plans again,
             at that iteration, through the model just refitted on it (the tracker's own runs), at
