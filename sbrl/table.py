@@ -53,6 +53,22 @@ def steps_to_first_safe(run: dict, level: float = FIRST_SAFE) -> int | None:
     return next((e["real_env_steps"] for e in run.get("evaluations", []) if e["safe_rate"] >= level), None)
 
 
+def cumulative_unsafe(run: dict) -> list[tuple[int, int]]:
+    """``(real env steps so far, real episodes that entered Su so far)`` after each collected batch of ``run``.
+
+    Example:
+        >>> batches = [{"real_env_steps": 100, "unsafe_episodes": 2}, {"real_env_steps": 200, "unsafe_episodes": 0},
+        ...            {"real_env_steps": 300, "unsafe_episodes": 1}]
+        >>> cumulative_unsafe({"training_safety": {"per_batch": batches}})
+        [(100, 2), (200, 2), (300, 3)]
+    """
+    points, total = [], 0
+    for batch in (run.get("training_safety") or {}).get("per_batch", []):
+        total += batch["unsafe_episodes"]
+        points.append((batch["real_env_steps"], total))
+    return points
+
+
 def _value(run: dict, field: str):
     if field == "data_only":
         return (run.get("data_only_bound") or {}).get("bound")
@@ -104,17 +120,25 @@ def system_label(run: dict) -> str:
 
 
 def method_label(run: dict) -> str:
-    """The table's name of a run's method: its algorithm, marked when the soft barrier ran on the known model or an ensemble.
+    """The table's name of a run's method: its algorithm, marked when the soft barrier ran on the known
+    model or an ensemble, or when a CMDP baseline constrained the 0/1 cost indicator instead of the
+    paper's signed cost (``algo.constraint.signal=cost``: a constraint of another kind, not a seed of the same method).
 
     Example:
         >>> method_label({"algo": "soft_barrier", "config": {"algo": {"model": "known"}}})
         'soft_barrier[known model]'
         >>> method_label({"algo": "soft_barrier", "config": {"algo": {"model": "learned", "networks": {"model_members": 5}}}})
         'soft_barrier[ensemble of 5]'
+        >>> method_label({"algo": "ppo_lag", "config": {"algo": {"constraint": {"signal": "cost", "limit": 0.0, "cumulative": False}}}})
+        'ppo_lag[cost <= 0]'
     """
     algo = run.get("config", {}).get("algo", {})
     if algo.get("model") == "known":
         return run["algo"] + "[known model]"
+    constraint = algo.get("constraint") or {}
+    if constraint.get("signal") == "cost":
+        per = " per episode" if constraint.get("cumulative") else ""
+        return f"{run['algo']}[cost{per} <= {float(constraint.get('limit', 0.0)):g}]"
     members = (algo.get("networks") or {}).get("model_members", 1)
     return run["algo"] + (f"[ensemble of {members}]" if members > 1 else "")
 
@@ -241,26 +265,37 @@ def csv_text(cells: dict) -> str:
 
 
 def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
-    """s_e against real env steps per method (mean over seeds of the training-time evaluations), a panel per system."""
+    """A column per system: s_e against real env steps per method (mean over seeds of the training-time
+    evaluations) above, and the real episodes that entered Su while the method learned, cumulative
+    against its real env steps (mean over seeds of ``training_safety.per_batch``), below."""
     from sbrl.plotting import plt, save_figure
 
     systems = _order({system_label(r) for r in runs}, SYSTEM_ORDER)
-    fig, axes = plt.subplots(1, len(systems), figsize=(4 * len(systems), 3.2), squeeze=False)
-    for ax, system in zip(axes[0], systems):
+    fig, axes = plt.subplots(2, len(systems), figsize=(4 * len(systems), 6.4), squeeze=False)
+    for column, system in enumerate(systems):
+        top, bottom = axes[0][column], axes[1][column]
         for algo in _order({method_label(r) for r in runs if system_label(r) == system}, ALGO_ORDER):
-            curves = [r.get("evaluations", []) for r in runs if system_label(r) == system and method_label(r) == algo]
-            points = defaultdict(list)
-            for curve in curves:
-                for e in curve:
+            members = [r for r in runs if system_label(r) == system and method_label(r) == algo]
+            points, unsafe = defaultdict(list), defaultdict(list)
+            for run in members:
+                for e in run.get("evaluations", []):
                     points[e["real_env_steps"]].append(e["safe_rate"])
+                for steps, total in cumulative_unsafe(run):
+                    unsafe[steps].append(total)
             if points:
                 steps = sorted(points)
-                ax.plot(steps, [100 * statistics.fmean(points[s]) for s in steps], marker=".", label=algo)
-        ax.set_xscale("log")
-        ax.set_xlabel("real env steps")
-        ax.set_ylabel("s_e (%)")
-        ax.set_title(system, fontsize=9)
-        ax.legend(fontsize=7)
+                top.plot(steps, [100 * statistics.fmean(points[s]) for s in steps], marker=".", label=algo)
+            if unsafe:
+                steps = sorted(unsafe)
+                bottom.plot(steps, [statistics.fmean(unsafe[s]) for s in steps], label=algo)
+        for ax, ylabel in ((top, "s_e (%)"), (bottom, "unsafe episodes while learning (cumulative)")):
+            ax.set_xscale("log")
+            ax.set_xlabel("real env steps")
+            ax.set_ylabel(ylabel, fontsize=8)
+            ax.set_title(system, fontsize=9)
+            if ax.lines:
+                ax.legend(fontsize=7)
+        bottom.set_yscale("symlog", linthresh=10)
     return save_figure(fig, path)
 
 

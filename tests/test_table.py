@@ -78,3 +78,15 @@ def test_equal_budgets_and_steps_to_the_first_safe_evaluation(tmp_path):
     for run in runs:
         (tmp_path / run["_path"] / "metrics.json").write_text(json.dumps({k: v for k, v in run.items() if k != "_path"}))
     assert table_main([str(tmp_path)]) == 0
+
+
+def test_a_cmdp_run_under_the_cost_indicator_is_a_method_of_its_own(tmp_path):
+    """PPO-L constraining the 0/1 cost is not a seed of the paper's PPO-L (signed cost): both keep their seed 0."""
+    write_run(tmp_path / "paper", algo="ppo_lag", seed=0, safe_rate=0.0)
+    write_run(tmp_path / "cost", algo="ppo_lag", seed=0, safe_rate=1.0)
+    metrics = json.loads((tmp_path / "cost" / "metrics.json").read_text())
+    metrics["config"]["algo"] = {"constraint": {"signal": "cost", "limit": 0.0, "cumulative": False}}
+    (tmp_path / "cost" / "metrics.json").write_text(json.dumps(metrics))
+    cells = summarize([json.loads((tmp_path / d / "metrics.json").read_text()) | {"_path": d} for d in ("paper", "cost")])
+    assert set(cells) == {("ppo_lag", "sde2d"), ("ppo_lag[cost <= 0]", "sde2d")}
+    assert cells[("ppo_lag[cost <= 0]", "sde2d")]["s_e"][0] == 100.0 and cells[("ppo_lag", "sde2d")]["s_e"][0] == 0.0
