@@ -494,3 +494,26 @@ def test_data_each_iteration_refits_the_state_normalisation_before_every_later_f
     assert bool((refitted[1] > 1.15 * refitted[0]).all()), "the second fit saw the wider states (those inside the model region)"
     with pytest.raises(ValueError, match="model_normalization"):
         PhaseSizes(model_normalization="each")
+
+
+def test_the_newest_batch_is_scored_by_the_plain_nll_also_under_the_beta_nll():
+    """model/heldout_nll is the plain NLL of the batch before the fit, not the (smaller) beta-weighted training loss."""
+    from sbrl.modules import DeterministicPolicy, SoftBarrier
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from sbrl.trainers import PhaseSizes, SoftBarrierStepper
+
+    real = make("sde2d", batch_size=8, seed=0)
+    model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), batch_size=None, seed=0)
+    policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+    rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+    rb.extend(collect_transitions(real, 800))
+    loss = SDEModelLoss(model.sde, dt=model.dt, beta=1.0)
+    stepper = SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=5), rb,
+                                 PhaseSizes(model_steps=5, barrier_steps=1, policy_steps=1, policy_batch_size=4, imagined_episodes=4), seed=0)
+    batch = collect_transitions(real, 400)
+    assert math.isnan(stepper.heldout_nll(batch)), "no score before the first fit"
+    stepper.step(None, None)
+    with torch.no_grad():
+        plain, weighted = float(loss.nll(batch).mean()), float(loss(batch)["loss_model_nll"])
+    assert abs(plain - weighted) > 1e-3, "the beta-NLL differs from the plain NLL here, so the test can tell them apart"
+    assert stepper.heldout_nll(batch) == pytest.approx(plain, rel=1e-6)

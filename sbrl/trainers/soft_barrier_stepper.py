@@ -293,6 +293,9 @@ class SoftBarrierStepper(OptimizationStepper):
         """The model's NLL of the newest real batch before it is fitted on it (NaN before the first fit or without a batch).
 
         Only transitions the model is fitted on count (those inside its region with ``model_data="state_space"``).
+        The score is the plain NLL (:meth:`~sbrl.objectives.SDEModelLoss.nll`; an ensemble's members'
+        mean), also when the model trains on the beta-NLL (``model_nll_beta > 0``), so that it is
+        comparable across runs and with ``fit_model``'s early-stopping score.
         """
         if batch is None or not bool(self.model_loss.sde.normalization_fitted):
             return float("nan")
@@ -302,7 +305,7 @@ class SoftBarrierStepper(OptimizationStepper):
                 flat = transitions_inside(flat, self.model_loss, Box(*region))
             except ValueError:
                 return float("nan")
-        return float(self.model_loss(flat.to(self.model_env.device))["loss_model_nll"])
+        return float(self.model_loss.nll(flat.to(self.model_env.device)).mean())
 
     def _fit_model(self):
         s = self.sizes
