@@ -27,7 +27,7 @@ from collections import defaultdict
 from pathlib import Path
 
 SYSTEM_ORDER = ("sde2d", "cartpole", "rocket", "quadrotor")
-ALGO_ORDER = ("soft_barrier", "soft_barrier[ensemble of 5]", "soft_barrier[known model]", "ppo_lag", "focops", "ppo", "reference")
+ALGO_ORDER = ("soft_barrier", "soft_barrier[ensemble of 5]", "soft_barrier[known model]", "ppo_lag", "ppo_lag[cost <= 0]", "focops", "ppo", "reference")
 METRICS = (
     ("s_e", "safe_rate", 100.0, "%"), ("1 - eta", "practical_bound", 100.0, "%"), ("data-only bound", "data_only", 100.0, "%"),
     ("J", "return_mean", 1.0, ""),
