@@ -271,6 +271,7 @@ def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
     from sbrl.plotting import plt, save_figure
 
     systems = _order({system_label(r) for r in runs}, SYSTEM_ORDER)
+    colors = {algo: f"C{i % 10}" for i, algo in enumerate(_order({method_label(r) for r in runs}, ALGO_ORDER))}  # one per method, in both rows
     fig, axes = plt.subplots(2, len(systems), figsize=(4 * len(systems), 6.4), squeeze=False)
     for column, system in enumerate(systems):
         top, bottom = axes[0][column], axes[1][column]
@@ -284,10 +285,10 @@ def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
                     unsafe[steps].append(total)
             if points:
                 steps = sorted(points)
-                top.plot(steps, [100 * statistics.fmean(points[s]) for s in steps], marker=".", label=algo)
+                top.plot(steps, [100 * statistics.fmean(points[s]) for s in steps], marker=".", label=algo, color=colors[algo])
             if unsafe:
                 steps = sorted(unsafe)
-                bottom.plot(steps, [statistics.fmean(unsafe[s]) for s in steps], label=algo)
+                bottom.plot(steps, [statistics.fmean(unsafe[s]) for s in steps], label=algo, color=colors[algo])
         for ax, ylabel in ((top, "s_e (%)"), (bottom, "unsafe episodes while learning (cumulative)")):
             ax.set_xscale("log")
             ax.set_xlabel("real env steps")
@@ -296,6 +297,7 @@ def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
             if ax.lines:
                 ax.legend(fontsize=7)
         bottom.set_yscale("symlog", linthresh=10)
+        bottom.set_ylim(bottom=0)
     return save_figure(fig, path)
 
 
