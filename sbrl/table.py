@@ -281,8 +281,8 @@ def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
             for run in members:
                 for e in run.get("evaluations", []):
                     points[e["real_env_steps"]].append(e["safe_rate"])
-                for steps, total in cumulative_unsafe(run):
-                    unsafe[steps].append(total)
+                for at, total in cumulative_unsafe(run):
+                    unsafe[at].append(total)
             if points:
                 steps = sorted(points)
                 top.plot(steps, [100 * statistics.fmean(points[s]) for s in steps], marker=".", label=algo, color=colors[algo])
