@@ -264,6 +264,49 @@ def csv_text(cells: dict) -> str:
     return out.getvalue()
 
 
+def per_seed_markdown(runs: list[dict]) -> str:
+    """A Markdown row per system and method with every seed's value in seed order (``a / b / c``):
+    s_e, J, the cartpole's balanced share, unsafe training episodes, real steps, s_e and J at 1x and
+    s_e at 5x the soft barrier's real steps on that system, training seconds.
+
+    Example:
+        >>> run = {"system": "sde2d", "algo": "ppo", "seed": 0, "safe_rate": 0.5, "return_mean": -60.0, "real_env_steps": 200,
+        ...        "timing": {"train_seconds": 3.0}, "evaluations": [{"real_env_steps": 100, "safe_rate": 1.0, "return_mean": -90.0}]}
+        >>> sb = {"system": "sde2d", "algo": "soft_barrier", "seed": 0, "safe_rate": 1.0, "return_mean": -70.0, "real_env_steps": 100,
+        ...       "timing": {"train_seconds": 2.0}}
+        >>> print(per_seed_markdown([run, sb]).splitlines()[-1])
+        | sde2d | ppo | 0 | 50.0% | -60.0 |  |  | 200 | 100.0 | -90.0 | 100.0 | 3 |
+    """
+    head = ("| system | method | seeds | s_e | J | task | unsafe episodes while training | real steps | s_e @1x | J @1x | s_e @5x | train s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines = list(head)
+    joined = lambda values, fmt: " / ".join("-" if v is None else fmt.format(v) for v in values)
+    for system in _order({system_label(r) for r in runs}, SYSTEM_ORDER):
+        here = [r for r in runs if system_label(r) == system]
+        reference = [r["real_env_steps"] for r in here if method_label(r) == "soft_barrier"]
+        unit = statistics.fmean(reference) if reference else None
+        for algo in _order({method_label(r) for r in here}, ALGO_ORDER):
+            members = sorted((r for r in here if method_label(r) == algo), key=lambda r: r["seed"])
+            task = ""
+            if all("cartpole_balance" in m for m in members):
+                task = "balanced " + joined([100 * m["cartpole_balance"]["balanced_share"] for m in members], "{:.0f}") + "%"
+            safety = [m.get("training_safety") or {} for m in members]
+            unsafe = joined([t.get("unsafe_episodes") for t in safety], "{:,}") if any(safety) else ""
+            if unsafe and safety[0].get("episodes"):
+                unsafe += f" of {safety[0]['episodes']:,}"
+            budget = ["", "", ""]
+            if unit is not None and algo != "soft_barrier" and any(m.get("evaluations") for m in members):
+                ones, fives = [at_budget(m, unit) for m in members], [at_budget(m, 5 * unit) for m in members]
+                budget = [joined([None if b is None else 100 * b["safe_rate"] for b in ones], "{:.1f}"),
+                          joined([None if b is None else b["return_mean"] for b in ones], "{:.1f}"),
+                          joined([None if b is None else 100 * b["safe_rate"] for b in fives], "{:.1f}")]
+            lines.append(f"| {system} | {algo} | {', '.join(str(m['seed']) for m in members)} | "
+                         f"{joined([100 * m['safe_rate'] for m in members], '{:.1f}')}% | {joined([m['return_mean'] for m in members], '{:.1f}')} | "
+                         f"{task} | {unsafe} | {members[0]['real_env_steps']:,} | {' | '.join(budget)} | "
+                         f"{joined([m['timing']['train_seconds'] for m in members], '{:.0f}')} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_sample_efficiency(runs: list[dict], path: Path) -> Path:
     """A column per system: s_e against real env steps per method (mean over seeds of the training-time
     evaluations) above, and the real episodes that entered Su while the method learned, cumulative
@@ -306,6 +349,7 @@ def main(argv=None) -> int:
     parser.add_argument("directories", nargs="+", type=Path, help="sbrl-train run or sweep directories")
     parser.add_argument("--csv", type=Path, default=None, help="also write the CSV here")
     parser.add_argument("--png", type=Path, default=None, help="also save the sample-efficiency plot here")
+    parser.add_argument("--per-seed", action="store_true", help="also print a row per system and method with every seed's values")
     args = parser.parse_args(argv)
     try:
         runs = find_metrics(args.directories)
@@ -315,6 +359,8 @@ def main(argv=None) -> int:
     cells = summarize(runs)
     print(markdown(cells))
     print()
+    if args.per_seed:
+        print(per_seed_markdown(runs))
     text = csv_text(cells)
     print(text, end="")
     if args.csv is not None:

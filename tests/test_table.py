@@ -90,3 +90,16 @@ def test_a_cmdp_run_under_the_cost_indicator_is_a_method_of_its_own(tmp_path):
     cells = summarize([json.loads((tmp_path / d / "metrics.json").read_text()) | {"_path": d} for d in ("paper", "cost")])
     assert set(cells) == {("ppo_lag", "sde2d"), ("ppo_lag[cost <= 0]", "sde2d")}
     assert cells[("ppo_lag[cost <= 0]", "sde2d")]["s_e"][0] == 100.0 and cells[("ppo_lag", "sde2d")]["s_e"][0] == 0.0
+
+
+def test_the_per_seed_table_lists_every_seed_in_order_and_the_budgets_of_the_baselines(tmp_path, capsys):
+    write_run(tmp_path / "sb0", seed=0)
+    write_run(tmp_path / "sb1", seed=1, safe_rate=0.5)
+    write_run(tmp_path / "ppo", algo="ppo", seed=0, safe_rate=0.0)
+    ppo = json.loads((tmp_path / "ppo" / "metrics.json").read_text())
+    ppo["evaluations"] = [{"real_env_steps": 100, "safe_rate": 1.0, "return_mean": -90.0}, {"real_env_steps": 500, "safe_rate": 0.2, "return_mean": -50.0}]
+    (tmp_path / "ppo" / "metrics.json").write_text(json.dumps(ppo))
+    assert table_main([str(tmp_path), "--per-seed"]) == 0
+    out = capsys.readouterr().out
+    assert "| sde2d | soft_barrier | 0, 1 | 100.0 / 50.0% | -70.0 / -71.0 |  | 3 / 4 of 10 | 100 |" in out
+    assert "| sde2d | ppo | 0 | 0.0% | -70.0 |  | 3 of 10 | 100 | 100.0 | -90.0 | 20.0 | 1 |" in out
