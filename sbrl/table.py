@@ -143,8 +143,8 @@ def method_label(run: dict) -> str:
     return run["algo"] + (f"[ensemble of {members}]" if members > 1 else "")
 
 
-def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {message}", file=sys.stderr)) -> dict:
-    """``{(method label, system label): cell}`` with mean/std per metric, seeds, mean real env steps and wall time.
+def group_runs(runs: list[dict], warn=lambda message: print(f"sbrl-table: {message}", file=sys.stderr)) -> dict:
+    """``{(method label, system label): {seed: run}}``.
 
     A seed counts once per cell: a second run of the same method, system and seed is left out with
     a warning naming both files (the first in path order is kept). Runs whose system shares a name
@@ -163,11 +163,21 @@ def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {messag
     for name, variants in sorted(labels.items()):
         if len(variants) > 1:
             warn(f"runs named {name!r} differ in their system's configuration; they are kept apart as {sorted(variants)}.")
+    return groups
+
+
+def budget_units(groups: dict) -> dict:
+    """The soft barrier's mean real steps per system label: the unit of the equal budgets (1x, 5x, 20x)."""
+    return {system: statistics.fmean(m["real_env_steps"] for m in by_seed.values())
+            for (method, system), by_seed in groups.items() if method == "soft_barrier"}
+
+
+def summarize(runs: list[dict], warn=lambda message: print(f"sbrl-table: {message}", file=sys.stderr)) -> dict:
+    """``{(method label, system label): cell}`` with mean/std per metric, seeds, mean real env steps and
+    wall time, over the runs grouped by :func:`group_runs` (one run per seed; ``warn`` gets its warnings)."""
+    groups = group_runs(runs, warn)
     cells = {}
-    reference_steps = {  # the soft barrier's mean real steps per system: the unit of the equal budgets
-        system: statistics.fmean(m["real_env_steps"] for m in by_seed.values())
-        for (method, system), by_seed in groups.items() if method == "soft_barrier"
-    }
+    reference_steps = budget_units(groups)
     for key, by_seed in groups.items():
         members = [by_seed[k] for k in sorted(by_seed)]
         cell = {"seeds": sorted(by_seed)}
@@ -267,7 +277,8 @@ def csv_text(cells: dict) -> str:
 def per_seed_markdown(runs: list[dict]) -> str:
     """A Markdown row per system and method with every seed's value in seed order (``a / b / c``):
     s_e, J, the cartpole's balanced share, unsafe training episodes, real steps, s_e and J at 1x and
-    s_e at 5x the soft barrier's real steps on that system, training seconds.
+    s_e at 5x the soft barrier's real steps on that system, training seconds. The seeds are those
+    of :func:`summarize` (:func:`group_runs`: a repeated seed is left out).
 
     Example:
         >>> run = {"system": "sde2d", "algo": "ppo", "seed": 0, "safe_rate": 0.5, "return_mean": -60.0, "real_env_steps": 200,
@@ -281,12 +292,13 @@ def per_seed_markdown(runs: list[dict]) -> str:
             "|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = list(head)
     joined = lambda values, fmt: " / ".join("-" if v is None else fmt.format(v) for v in values)
-    for system in _order({system_label(r) for r in runs}, SYSTEM_ORDER):
-        here = [r for r in runs if system_label(r) == system]
-        reference = [r["real_env_steps"] for r in here if method_label(r) == "soft_barrier"]
-        unit = statistics.fmean(reference) if reference else None
-        for algo in _order({method_label(r) for r in here}, ALGO_ORDER):
-            members = sorted((r for r in here if method_label(r) == algo), key=lambda r: r["seed"])
+    groups = group_runs(runs, warn=lambda message: None)  # the same seeds as the means table (which warned)
+    units = budget_units(groups)
+    for system in _order({s for _, s in groups}, SYSTEM_ORDER):
+        unit = units.get(system)
+        for algo in _order({a for a, s in groups if s == system}, ALGO_ORDER):
+            by_seed = groups[(algo, system)]
+            members = [by_seed[k] for k in sorted(by_seed)]
             task = ""
             if all("cartpole_balance" in m for m in members):
                 task = "balanced " + joined([100 * m["cartpole_balance"]["balanced_share"] for m in members], "{:.0f}") + "%"
