@@ -181,3 +181,26 @@ def test_the_disagreement_penalty_is_the_discounted_spread_and_steers_the_policy
 def test_the_disagreement_penalty_needs_an_ensemble():
     with pytest.raises(ValueError, match="disagreement_weight=1.0 needs an ensemble model"):
         _disagreement_loss(1.0, members=1)
+
+
+def test_predictive_nll_is_the_members_mixture():
+    """The ensemble's predictive NLL is -log of the mean of the members' step densities, computed by hand here,
+    and at most the members' mean NLL; for one SDE it is the plain NLL."""
+    from tensordict import TensorDict
+
+    torch.manual_seed(0)
+    sde = NeuralSDEEnsemble(2, 1, members=3, hidden=8, depth=1)
+    loss = SDEModelLoss(sde, dt=0.05)
+    s, a = torch.randn(16, 2), torch.randn(16, 1)
+    with torch.no_grad():
+        mean, std = sde.member_transition(s, a, 0.05)
+    nxt = mean[0] + std[0] * torch.randn(16, 2)       # drawn from member 0's step
+    td = TensorDict({"observation": s, "action": a, ("next", "observation"): nxt}, batch_size=[16])
+    with torch.no_grad():
+        by_hand = -torch.distributions.Normal(mean, std).log_prob(nxt).sum(-1).exp().mean(0).log()
+        got, members = loss.predictive_nll(td), loss.nll(td)
+    torch.testing.assert_close(got, by_hand, rtol=1e-4, atol=1e-4)
+    assert bool((got <= members + 1e-5).all()) and float((members - got).mean()) > 0.01
+    one = SDEModelLoss(NeuralSDE(2, 1, hidden=8, depth=1), dt=0.05)
+    with torch.no_grad():
+        torch.testing.assert_close(one.predictive_nll(td), one.nll(td))

@@ -297,10 +297,35 @@ def test_the_first_random_batches_ignore_the_policy():
 
     real = make("cartpole", batch_size=4, seed=0)
     still = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 1), ["observation"], ["action"])
-    collector = make_collector(train_config(), real, still, 400, 800, lambda: 0, init_random_frames=400)
+    collector = make_collector(train_config(), real, still, 400, 800, init_random_frames=400)
     first, second = (batch["action"].abs() for batch in collector)
     collector.shutdown()
     assert float(first.mean()) > 5 and float(first.max()) <= 20 and float(second.max()) == 0
+
+
+def test_every_real_batch_has_its_own_seed_also_while_the_trainer_waits_for_the_random_frames():
+    """Three random batches are three different batches (the stepper's iteration, which seeded them before, stands
+    still until TorchRL's Trainer has the random frames), and a collector resumed at batch k collects batch k again."""
+    from sbrl.envs import make
+    from sbrl.trainers.algorithms.common import make_collector
+    from tensordict.nn import TensorDictModule
+
+    real = make("rocket", batch_size=4, seed=0)
+    still = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 3), ["observation"], ["action"])
+    fresh = make_collector(train_config(), real, still, 160, 480, init_random_frames=480)
+    batches = [b.clone() for b in fresh]
+    fresh.shutdown()
+    assert len(batches) == 3
+    for one, other in ((0, 1), (1, 2), (0, 2)):
+        assert not torch.equal(batches[one]["action"], batches[other]["action"])
+        assert not torch.equal(batches[one][("next", "observation")], batches[other][("next", "observation")])
+    resumed = make_collector(train_config(), real, still, 160, 320, first_batch=1, init_random_frames=320)
+    again = next(iter(resumed)).clone()
+    resumed.shutdown()
+    torch.testing.assert_close(again["action"], batches[1]["action"])
+    torch.testing.assert_close(again[("next", "observation")], batches[1][("next", "observation")])
+    with pytest.raises(ValueError, match="first_batch"):
+        make_collector(train_config(), real, still, 160, 320, first_batch=-1)
 
 
 def test_policy_init_starts_from_saved_weights_and_rejects_what_does_not_fit(tmp_path):

@@ -130,6 +130,30 @@ class SDEModelLoss(KeyedInputs, LossModule):
         nll = self._terms(tensordict)[0]
         return nll.mean(0) if isinstance(self.sde, NeuralSDEEnsemble) else nll
 
+    def predictive_nll(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Per-transition NLL of the model's predictive density, shape ``tensordict.batch_size``.
+
+        For an ensemble that density is the members' equal mixture, ``-log (1/E) sum_e p_e(s' | s, a)``
+        (what an imagined step samples when it draws a member uniformly); it is at most the members'
+        mean NLL (:meth:`nll`, Jensen) and is lower where the members disagree. For one SDE it is :meth:`nll`.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from sbrl.modules import NeuralSDEEnsemble
+            >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+            <torch._C.Generator object at ...>
+            >>> loss = SDEModelLoss(NeuralSDEEnsemble(2, 1, members=3), dt=0.05)
+            >>> td = TensorDict({"observation": torch.randn(8, 2), "action": torch.randn(8, 1),
+            ...                  ("next", "observation"): torch.randn(8, 2)}, batch_size=[8])
+            >>> bool((loss.predictive_nll(td) <= loss.nll(td) + 1e-6).all())
+            True
+        """
+        nll = self._terms(tensordict)[0]
+        if not isinstance(self.sde, NeuralSDEEnsemble):
+            return nll
+        return math.log(nll.shape[0]) - torch.logsumexp(-nll, dim=0)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         nll, mean, std, next_state = self._terms(tensordict, self.beta)
         return TensorDict(

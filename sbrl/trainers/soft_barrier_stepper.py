@@ -289,13 +289,16 @@ class SoftBarrierStepper(OptimizationStepper):
         self.barrier_loss.generator.manual_seed(derived_seed(self.seed, k, SeedStream.BARRIER_SAMPLES))
 
     @torch.no_grad()
-    def heldout_nll(self, batch: TensorDictBase | None) -> float:
+    def heldout_nll(self, batch: TensorDictBase | None, mixture: bool = False) -> float:
         """The model's NLL of the newest real batch before it is fitted on it (NaN before the first fit or without a batch).
 
         Only transitions the model is fitted on count (those inside its region with ``model_data="state_space"``).
         The score is the plain NLL (:meth:`~sbrl.objectives.SDEModelLoss.nll`; an ensemble's members'
         mean), also when the model trains on the beta-NLL (``model_nll_beta > 0``), so that it is
-        comparable across runs and with ``fit_model``'s early-stopping score.
+        comparable across runs and with ``fit_model``'s early-stopping score. ``mixture=True`` scores
+        the ensemble's predictive density instead, the members' mixture
+        (:meth:`~sbrl.objectives.SDEModelLoss.predictive_nll`; the loop logs it as
+        ``model/heldout_nll_mixture``).
         """
         if batch is None or not bool(self.model_loss.sde.normalization_fitted):
             return float("nan")
@@ -305,7 +308,8 @@ class SoftBarrierStepper(OptimizationStepper):
                 flat = transitions_inside(flat, self.model_loss, Box(*region))
             except ValueError:
                 return float("nan")
-        return float(self.model_loss.nll(flat.to(self.model_env.device)).mean())
+        score = self.model_loss.predictive_nll if mixture else self.model_loss.nll
+        return float(score(flat.to(self.model_env.device)).mean())
 
     def _fit_model(self):
         s = self.sizes
@@ -353,10 +357,12 @@ class SoftBarrierStepper(OptimizationStepper):
         metrics = {}
         if self.model_loss is not None:  # a known model (KnownModelEnv) has no model phase
             heldout = self.heldout_nll(sub_batch)
+            mixture = self.heldout_nll(sub_batch, mixture=True) if self.model_env.members > 1 else None
             fit = self.clock.timed("model", self._fit_model)
             metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std,
                        "model/steps": len(fit.nll)}
             if self.model_env.members > 1:
+                metrics["model/heldout_nll_mixture"] = mixture
                 metrics["model/disagreement"] = self.disagreement()
 
         policy = self.policy_loss.policy

@@ -67,7 +67,7 @@ class CMDPAlgorithm:
         stepper = CMDPStepper(loss, actor, critic, cost_critic, constraint, PPOSizes(**algo.ppo), seed=cfg.seed, clock=clock)
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
         total_frames = frames_per_batch * algo.iterations
-        collector = make_collector(cfg, real, actor, frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration)
+        collector = make_collector(cfg, real, actor, frames_per_batch, max(total_frames - done_frames, frames_per_batch), done_frames // frames_per_batch)
         trainer = stock_trainer(cfg, collector, loss, stepper, total_frames, run_dir)
         hooks = attach_common_hooks(
             cfg, trainer, collector, real, actor, None, None, run_dir, extra, lambda: multiplier.value, eta_label="multiplier", clock=clock,

@@ -25,6 +25,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import AdditiveGaussianModule
 from torchrl.trainers import Trainer, TrainerHookBase, UpdateWeights
 
+from sbrl._validation import check_positive_int
 from sbrl.control import BodyFrameFeatures
 from sbrl.evaluation import ImaginedEvaluationHook, SafetyEvaluation, SafetyEvaluationHook
 from sbrl.plotting import plot_curves, plot_series, plot_trajectories, save_figure
@@ -110,18 +111,27 @@ class ProgressDescription(TrainerHookBase):
         trainer.register_op("post_steps_log", self)
 
 
-def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, total_frames: int, iteration: Callable[[], int],
+def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, total_frames: int, first_batch: int = 0,
                    init_random_frames: int = 0) -> Collector:
-    """One TorchRL ``Collector`` for the run, reseeding the real env and torch from ``(seed, iteration)`` before each batch.
+    """One TorchRL ``Collector`` for the run, reseeding the real env and torch from ``(seed, k)`` before batch ``k``.
 
-    Its first ``init_random_frames`` frames take uniformly random actions from the env's action spec
-    (TorchRL's ``init_random_frames``) instead of the policy's.
+    ``k`` counts the run's real batches, from ``first_batch`` (the batches a resumed run has already
+    collected). Its first ``init_random_frames`` frames take uniformly random actions from the env's
+    action spec (TorchRL's ``init_random_frames``) instead of the policy's. The batch count, not the
+    optimiser's iteration, seeds them: TorchRL's ``Trainer`` runs no optimisation step until the
+    random frames are in, so an iteration count stands still over them (and seeded every random
+    batch alike: three identical batches, before 2026-12-23).
     """
+    check_positive_int("frames_per_batch", frames_per_batch)
+    if not isinstance(first_batch, int) or first_batch < 0:
+        raise ValueError(f"first_batch={first_batch!r} is invalid: expected the number of batches already collected (an integer >= 0).")
+    collected = [first_batch]
 
     def reseed() -> None:
-        # iteration k's real data depends on (seed, k) and the policy only, so a resumed run collects
+        # batch k's real data depends on (seed, k) and the policy only, so a resumed run collects
         # exactly what the uninterrupted one did
-        k = iteration()
+        k = collected[0]
+        collected[0] += 1
         real_env.set_seed(derived_seed(cfg.seed, k, SeedStream.COLLECTION_ENV))
         torch.manual_seed(derived_seed(cfg.seed, k, SeedStream.COLLECTION_TORCH))
 

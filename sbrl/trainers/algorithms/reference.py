@@ -36,7 +36,7 @@ class ReferenceAlgorithm:
         real = make_real_env(cfg)
         policy = reference_controller(real)
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
-        collector = make_collector(cfg, real, policy, frames_per_batch, frames_per_batch, lambda: 0)
+        collector = make_collector(cfg, real, policy, frames_per_batch, frames_per_batch)
         trainer = stock_trainer(cfg, collector, policy, _NoStepper(), frames_per_batch, run_dir)
         hooks = attach_common_hooks(cfg, trainer, collector, real, policy, None, None, run_dir, extra, lambda: None)
         hooks.selection.rule = "last"

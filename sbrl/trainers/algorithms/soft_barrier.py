@@ -57,6 +57,20 @@ def check_real_distillation(guide: GuideConfig, iterations: int) -> None:
         )
 
 
+def stepper_iterations(cfg: DictConfig) -> int:
+    """The outer iterations that run the three phases: ``env.iterations`` less all but the last random batch.
+
+    TorchRL's ``Trainer`` takes no optimisation step until ``algo.init_random_batches`` batches of
+    random actions are in, so the first step comes after the last of them.
+
+    Example:
+        >>> from omegaconf import OmegaConf
+        >>> stepper_iterations(OmegaConf.create({"env": {"iterations": 24}, "algo": {"init_random_batches": 3}}))
+        22
+    """
+    return int(cfg.env.iterations) - max(int(cfg.algo.init_random_batches) - 1, 0)
+
+
 def guide_config(algo: DictConfig) -> GuideConfig | None:
     """``algo.guide`` as a :class:`~sbrl.trainers.guide_phase.GuideConfig` (checked), ``None`` where it lists no iteration."""
     guide = GuideConfig(**OmegaConf.to_container(algo.guide, resolve=True))
@@ -87,7 +101,7 @@ class SoftBarrierRun(TrainingRun):
     replay: AccumulatingReplay = None
     barrier_loss_kwargs: dict = None
 
-    curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/disagreement", "model/delta_*")
+    curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/heldout_nll_mixture", "model/disagreement", "model/delta_*")
 
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The practical bound of the selected policy (``algo.bound``), after a longer model fit on the run's real data."""
@@ -163,8 +177,10 @@ class SoftBarrierAlgorithm:
         algo = cfg.algo
         sizes = PhaseSizes(**algo.loop)
         guide = guide_config(algo)
+        if not isinstance(algo.init_random_batches, int) or algo.init_random_batches < 0:
+            raise ValueError(f"algo.init_random_batches={algo.init_random_batches!r} is invalid: expected an integer >= 0 (0: the policy collects from the start).")
         if guide is not None and guide.tracks_real:
-            check_real_distillation(guide, cfg.env.iterations)
+            check_real_distillation(guide, stepper_iterations(cfg))
         if sizes.policy_bootstrap and not algo.policy.gamma < 1:
             raise ValueError(
                 f"algo.policy.gamma={algo.policy.gamma!r} is invalid with algo.loop.policy_bootstrap=true: expected gamma < 1 "
@@ -176,8 +192,11 @@ class SoftBarrierAlgorithm:
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
         check_input_features("algo.networks.policy_features", algo.networks.policy_features)
-        if not isinstance(algo.init_random_batches, int) or algo.init_random_batches < 0:
-            raise ValueError(f"algo.init_random_batches={algo.init_random_batches!r} is invalid: expected an integer >= 0 (0: the policy collects from the start).")
+        if stepper_iterations(cfg) < 1:
+            raise ValueError(
+                f"algo.init_random_batches={algo.init_random_batches} leaves no batch for the policy within env.iterations={cfg.env.iterations}: "
+                "expected at most env.iterations random batches."
+            )
         init = algo.networks.policy_init
         if init is not None and not Path(init).is_file():
             raise FileNotFoundError(
@@ -264,10 +283,10 @@ class SoftBarrierAlgorithm:
             collection = GuidedCollectionPolicy(collection)
         stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss,
                                      guide=guide, collection=collection if isinstance(collection, GuidedCollectionPolicy) else None,
-                                     iterations=cfg.env.iterations)
+                                     iterations=stepper_iterations(cfg))
         collector = make_collector(
             cfg, real, collection,
-            frames_per_batch, max(total_frames - done_frames, frames_per_batch), lambda: stepper.iteration,
+            frames_per_batch, max(total_frames - done_frames, frames_per_batch), done_frames // frames_per_batch,
             init_random_frames=max(0, int(algo.init_random_batches) * frames_per_batch - done_frames),
         )
         trainer = stock_trainer(cfg, collector, policy_loss, stepper, total_frames, run_dir)
