@@ -96,8 +96,10 @@ def test_model_kinematics_reaches_the_model(tmp_path):
     s = torch.zeros(1, 13)
     s[0, 3], s[0, 6] = 2.0, 1.0
     assert float(run.model_loss.sde.drift_prior(s)[0, 0]) == 2.0
+    # the likelihood scores the projected step, as the model env steps (the unit quaternion)
+    assert run.model_loss.project is not None and run.model_loss.project == run.model_env.project
     plain, _ = build_run(train_config("env=rocket", "algo.networks.model_kinematics=false"), tmp_path)
-    assert plain.model_loss.sde.drift_prior is None
+    assert plain.model_loss.sde.drift_prior is None and plain.model_loss.project is None
 
 
 def test_the_model_env_projects_its_states_as_the_system_does():

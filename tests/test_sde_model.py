@@ -517,3 +517,30 @@ def test_the_newest_batch_is_scored_by_the_plain_nll_also_under_the_beta_nll():
         plain, weighted = float(loss.nll(batch).mean()), float(loss(batch)["loss_model_nll"])
     assert abs(plain - weighted) > 1e-3, "the beta-NLL differs from the plain NLL here, so the test can tell them apart"
     assert stepper.heldout_nll(batch) == pytest.approx(plain, rel=1e-6)
+
+
+def test_the_loss_scores_the_projected_step_mean():
+    """With ``project`` the step's mean is mapped as the real step maps its state (rocket: the unit quaternion), and the
+    NLL is the Gaussian's at that mean; with the kinematics prior the quaternion's mean is then the real step's exactly,
+    where the unprojected mean misses it by the renormalisation."""
+    from sbrl.control import reference_controller
+
+    real = make("rocket", batch_size=8, seed=0)
+    system = real.system
+    data = collect_transitions(real, 320, policy=reference_controller(real))
+    torch.manual_seed(0)
+    sde = NeuralSDE(13, 3, hidden=16, depth=1, drift_prior=system.kinematics)
+    sde.fit_normalization(data["observation"], data["action"], data["next", "observation"], system.dt)
+    sde.drift = lambda state, action: system.kinematics(state)   # the networks add nothing: the drift is the prior
+    plain, projected = SDEModelLoss(sde, dt=system.dt), SDEModelLoss(sde, dt=system.dt, project=system.project)
+    s, a, nxt = data["observation"], data["action"], data["next", "observation"]
+    with torch.no_grad():
+        mean, std = sde.transition(s, a, system.dt)
+        by_hand = gaussian_nll(nxt, system.project(mean), std).sum(-1)
+        torch.testing.assert_close(projected.nll(data), by_hand)
+        q_error = (system.project(mean) - nxt)[..., 6:10].abs().max()
+        q_error_unprojected = (mean - nxt)[..., 6:10].abs().max()
+        assert float(q_error) < 1e-5 < float(q_error_unprojected)
+        assert float(projected.nll(data).mean()) < float(plain.nll(data).mean())
+    with pytest.raises(TypeError, match="project must be a callable"):
+        SDEModelLoss(sde, dt=system.dt, project="unit quaternion")

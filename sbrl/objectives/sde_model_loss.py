@@ -52,6 +52,13 @@ class SDEModelLoss(KeyedInputs, LossModule):
         dt (float): the control interval of the transitions.
         bootstrap (bool): the members' bootstrap weights (ensembles only). Default ``True``.
         beta (float): the beta-NLL's power, in [0, 1]. Default 0 (the plain NLL).
+        project (callable, optional): the map the real step applies after it (``ControlSystem.project``:
+            the rigid bodies' unit quaternion), applied to the step's mean before the likelihood, as
+            :class:`~sbrl.envs.SDEModelEnv` (``project=``) applies it to the imagined states. Without
+            it the drift must learn the renormalisation's second-order part (``O(dt^2 |w|^2)`` on
+            the quaternion, which has no noise), and where the policy turns faster than the data did,
+            the quaternion's tiny predicted std made the NLL of rocket's first policy batch 332.7
+            (71 to 109 nats per quaternion coordinate; README, results: rocket). Default ``None``.
 
     Example:
         >>> from sbrl.modules import NeuralSDE
@@ -85,7 +92,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    def __init__(self, sde: NeuralSDE, dt: float, bootstrap: bool = True, beta: float = 0.0):
+    def __init__(self, sde: NeuralSDE, dt: float, bootstrap: bool = True, beta: float = 0.0, project=None):
         super().__init__()
         self._set_in_keys()
         if not isinstance(sde, NeuralSDE):
@@ -96,6 +103,9 @@ class SDEModelLoss(KeyedInputs, LossModule):
         if not (isinstance(beta, (int, float)) and 0 <= beta <= 1):
             raise ValueError(f"beta={beta!r} is invalid: expected a number in [0, 1] (0: the plain NLL, 0.5: the usual beta-NLL).")
         self.beta = float(beta)
+        if project is not None and not callable(project):
+            raise TypeError(f"project must be a callable state -> state (e.g. system.project) or None, got {type(project).__name__}.")
+        self.project = project
 
 
     def _terms(self, tensordict: TensorDictBase, beta: float = 0.0):
@@ -108,6 +118,8 @@ class SDEModelLoss(KeyedInputs, LossModule):
         check_finite("SDEModelLoss input 'action'", action)
         ensemble = isinstance(self.sde, NeuralSDEEnsemble)
         mean, std = (self.sde.member_transition if ensemble else self.sde.transition)(state, action, self.dt)
+        if self.project is not None:
+            mean = self.project(mean)
         if self.sde.deterministic:
             unit = self.sde.diffusion_scale * math.sqrt(self.dt)
             nll = 0.5 * (((next_state - mean) / unit) ** 2).sum(-1)

@@ -259,7 +259,7 @@ class SoftBarrierAlgorithm:
                 member_sampling=algo.loop.model_member_sampling, pessimistic=algo.loop.model_pessimistic,
                 project=system.project if net.model_kinematics else None,
             )
-            model_loss = SDEModelLoss(sde, dt=model_env.dt, beta=algo.loop.model_nll_beta)
+            model_loss = SDEModelLoss(sde, dt=model_env.dt, beta=algo.loop.model_nll_beta, project=model_env.project)
         features = make_input_features(net.policy_features, system)
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth, features=features).to(device)
         if net.policy_init is not None:
