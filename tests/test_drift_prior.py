@@ -92,7 +92,7 @@ def test_model_kinematics_on_a_system_without_them_is_rejected_before_training(t
 def test_model_kinematics_reaches_the_model(tmp_path):
     from sbrl.train import build_run
 
-    run, _ = build_run(train_config("env=rocket", "algo.networks.model_kinematics=true"), tmp_path)
+    run, _ = build_run(train_config("env=rocket", "algo.networks.model_kinematics=true", "algo.networks.model_project_likelihood=true"), tmp_path)
     s = torch.zeros(1, 13)
     s[0, 3], s[0, 6] = 2.0, 1.0
     assert float(run.model_loss.sde.drift_prior(s)[0, 0]) == 2.0
@@ -100,6 +100,8 @@ def test_model_kinematics_reaches_the_model(tmp_path):
     assert run.model_loss.project is not None and run.model_loss.project == run.model_env.project
     plain, _ = build_run(train_config("env=rocket", "algo.networks.model_kinematics=false"), tmp_path)
     assert plain.model_loss.sde.drift_prior is None and plain.model_loss.project is None
+    unprojected, _ = build_run(train_config("env=rocket", "algo.networks.model_kinematics=true"), tmp_path)   # the default
+    assert unprojected.model_loss.project is None and unprojected.model_env.project is not None
 
 
 def test_the_model_env_projects_its_states_as_the_system_does():

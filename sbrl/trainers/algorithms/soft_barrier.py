@@ -187,7 +187,8 @@ class SoftBarrierAlgorithm:
                 "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
             )
         for key, value in algo.networks.items():
-            if key not in ("barrier_pin_unsafe", "model_angle_features", "model_input_clip", "model_kinematics", "policy_features", "policy_init"):
+            if key not in ("barrier_pin_unsafe", "model_angle_features", "model_input_clip", "model_kinematics", "model_project_likelihood",
+                           "policy_features", "policy_init"):
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
@@ -259,7 +260,7 @@ class SoftBarrierAlgorithm:
                 member_sampling=algo.loop.model_member_sampling, pessimistic=algo.loop.model_pessimistic,
                 project=system.project if net.model_kinematics else None,
             )
-            model_loss = SDEModelLoss(sde, dt=model_env.dt, beta=algo.loop.model_nll_beta, project=model_env.project)
+            model_loss = SDEModelLoss(sde, dt=model_env.dt, beta=algo.loop.model_nll_beta, project=model_env.project if net.model_project_likelihood else None)
         features = make_input_features(net.policy_features, system)
         policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth, features=features).to(device)
         if net.policy_init is not None:
