@@ -17,6 +17,16 @@ from sbrl.objectives.common import KeyedInputs
 from sbrl.stats import gaussian_nll
 
 
+def mixture_nll(member_nll: torch.Tensor) -> torch.Tensor:
+    """``-log (1/E) sum_e exp(-nll_e)`` over the leading (members) dimension of ``member_nll``: the equal mixture's NLL.
+
+    Example:
+        >>> round(float(mixture_nll(torch.tensor([[1.0], [1.0]]))), 6)
+        1.0
+    """
+    return math.log(member_nll.shape[0]) - torch.logsumexp(-member_nll, dim=0)
+
+
 class SDEModelLoss(KeyedInputs, LossModule):
     """Negative log-likelihood of real transitions ``(s, a, s')`` under one Euler–Maruyama step.
 
@@ -137,10 +147,14 @@ class SDEModelLoss(KeyedInputs, LossModule):
         weight = torch.poisson(torch.ones_like(flat.detach()))
         return ((weight * flat).sum(-1) / weight.sum(-1).clamp_min(1.0)).mean()
 
+    def member_nll(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Each member's per-transition NLL (summed over coordinates), ``(members, *tensordict.batch_size)`` (one SDE: a leading 1)."""
+        nll = self._terms(tensordict)[0]
+        return nll if isinstance(self.sde, NeuralSDEEnsemble) else nll.unsqueeze(0)
+
     def nll(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Per-transition NLL (summed over coordinates), shape ``tensordict.batch_size``."""
-        nll = self._terms(tensordict)[0]
-        return nll.mean(0) if isinstance(self.sde, NeuralSDEEnsemble) else nll
+        return self.member_nll(tensordict).mean(0)
 
     def predictive_nll(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Per-transition NLL of the model's predictive density, shape ``tensordict.batch_size``.
@@ -161,10 +175,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
             >>> bool((loss.predictive_nll(td) <= loss.nll(td) + 1e-6).all())
             True
         """
-        nll = self._terms(tensordict)[0]
-        if not isinstance(self.sde, NeuralSDEEnsemble):
-            return nll
-        return math.log(nll.shape[0]) - torch.logsumexp(-nll, dim=0)
+        return mixture_nll(self.member_nll(tensordict))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         nll, mean, std, next_state = self._terms(tensordict, self.beta)

@@ -16,7 +16,7 @@ from sbrl.envs.sets import Box
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.common import policy_action
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
-from sbrl.objectives.sde_model_loss import SDEModelLoss
+from sbrl.objectives.sde_model_loss import SDEModelLoss, mixture_nll
 from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
@@ -300,16 +300,22 @@ class SoftBarrierStepper(OptimizationStepper):
         (:meth:`~sbrl.objectives.SDEModelLoss.predictive_nll`; the loop logs it as
         ``model/heldout_nll_mixture``).
         """
+        return self.heldout_scores(batch)[1 if mixture else 0]
+
+    @torch.no_grad()
+    def heldout_scores(self, batch: TensorDictBase | None) -> tuple[float, float]:
+        """:meth:`heldout_nll` both ways from one pass over the batch: (the members' mean NLL, the mixture's NLL)."""
+        nan = (float("nan"), float("nan"))
         if batch is None or not bool(self.model_loss.sde.normalization_fitted):
-            return float("nan")
+            return nan
         flat, region = batch.reshape(-1), self.model_region()
         if region is not None:
             try:
                 flat = transitions_inside(flat, self.model_loss, Box(*region))
             except ValueError:
-                return float("nan")
-        score = self.model_loss.predictive_nll if mixture else self.model_loss.nll
-        return float(score(flat.to(self.model_env.device)).mean())
+                return nan
+        members = self.model_loss.member_nll(flat.to(self.model_env.device))
+        return float(members.mean()), float(mixture_nll(members).mean())
 
     def _fit_model(self):
         s = self.sizes
@@ -356,8 +362,7 @@ class SoftBarrierStepper(OptimizationStepper):
         s = self.sizes
         metrics = {}
         if self.model_loss is not None:  # a known model (KnownModelEnv) has no model phase
-            heldout = self.heldout_nll(sub_batch)
-            mixture = self.heldout_nll(sub_batch, mixture=True) if self.model_env.members > 1 else None
+            heldout, mixture = self.heldout_scores(sub_batch)
             fit = self.clock.timed("model", self._fit_model)
             metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std,
                        "model/steps": len(fit.nll)}

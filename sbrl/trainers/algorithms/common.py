@@ -11,6 +11,7 @@ drawn (:meth:`TrainingRun.plots`).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -125,13 +126,12 @@ def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, tot
     check_positive_int("frames_per_batch", frames_per_batch)
     if not isinstance(first_batch, int) or first_batch < 0:
         raise ValueError(f"first_batch={first_batch!r} is invalid: expected the number of batches already collected (an integer >= 0).")
-    collected = [first_batch]
+    batches = itertools.count(first_batch)
 
     def reseed() -> None:
         # batch k's real data depends on (seed, k) and the policy only, so a resumed run collects
         # exactly what the uninterrupted one did
-        k = collected[0]
-        collected[0] += 1
+        k = next(batches)
         real_env.set_seed(derived_seed(cfg.seed, k, SeedStream.COLLECTION_ENV))
         torch.manual_seed(derived_seed(cfg.seed, k, SeedStream.COLLECTION_TORCH))
 
