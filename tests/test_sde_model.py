@@ -544,3 +544,36 @@ def test_the_loss_scores_the_projected_step_mean():
         assert float(projected.nll(data).mean()) < float(plain.nll(data).mean())
     with pytest.raises(TypeError, match="project must be a callable"):
         SDEModelLoss(sde, dt=system.dt, project="unit quaternion")
+
+
+def test_the_newest_batch_is_scored_as_the_model_env_steps_also_when_the_likelihood_is_unprojected():
+    """model/heldout_nll scores the step the model env takes (its mean mapped by the env's ``project``: rocket's unit
+    quaternion), not the unprojected Gaussian the loss may train on, which no imagined step samples from."""
+    from sbrl.control import reference_controller
+    from sbrl.modules import DeterministicPolicy, SoftBarrier
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from sbrl.trainers import PhaseSizes, SoftBarrierStepper
+
+    real = make("rocket", batch_size=8, seed=0)
+    system = real.system
+    torch.manual_seed(0)
+    model = SDEModelEnv.from_env(real, NeuralSDE(13, 3, hidden=16, depth=1, drift_prior=system.kinematics), batch_size=None, seed=0,
+                                 project=system.project)
+    policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+    rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+    rb.extend(collect_transitions(real, 320, policy=reference_controller(real)))
+    loss = SDEModelLoss(model.sde, dt=model.dt)   # trained on the unprojected mean (the tuning's likelihood)
+    stepper = SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb,
+                                 PhaseSizes(model_steps=5, barrier_steps=1, policy_steps=1, policy_batch_size=4, imagined_episodes=4), seed=0)
+    stepper.step(None, None)
+    batch = collect_transitions(real, 160, policy=reference_controller(real))
+    with torch.no_grad():
+        mean, std = model.transition(batch["observation"], batch["action"])   # the env's step: projected mean
+        as_stepped = float(gaussian_nll(batch["next", "observation"], mean, std).sum(-1).mean())
+        unprojected = float(loss.nll(batch).mean())
+    assert abs(as_stepped - unprojected) > 1e-2, "the projection changes the score here, so the test can tell them apart"
+    assert stepper.heldout_nll(batch) == pytest.approx(as_stepped, rel=1e-5)
+    with torch.no_grad():
+        assert float(loss.member_nll(batch, project=None).mean()) == pytest.approx(unprojected, rel=1e-6)
+    with pytest.raises(TypeError, match="project must be a callable"):
+        loss.member_nll(batch, project="unit quaternion")

@@ -294,8 +294,12 @@ class SoftBarrierStepper(OptimizationStepper):
 
         Only transitions the model is fitted on count (those inside its region with ``model_data="state_space"``).
         The score is the plain NLL (:meth:`~sbrl.objectives.SDEModelLoss.nll`; an ensemble's members'
-        mean), also when the model trains on the beta-NLL (``model_nll_beta > 0``), so that it is
-        comparable across runs and with ``fit_model``'s early-stopping score. ``mixture=True`` scores
+        mean) of the step as the model env takes it, its mean mapped by the env's ``project`` (the unit
+        quaternion on rocket and quadrotor: what :meth:`~sbrl.envs.SDEModelEnv.transition` returns and
+        imagined steps start from), also when the model trains on the beta-NLL (``model_nll_beta > 0``)
+        or on the unprojected mean, so that it is comparable across runs. (Scored unprojected, rocket's
+        first policy batch after three random ones read 1914.8, 219.7 to 860.0 nats in each quaternion
+        coordinate; the same model's step as its env takes it: -24.9.) ``mixture=True`` scores
         the ensemble's predictive density instead, the members' mixture
         (:meth:`~sbrl.objectives.SDEModelLoss.predictive_nll`; the loop logs it as
         ``model/heldout_nll_mixture``).
@@ -314,7 +318,9 @@ class SoftBarrierStepper(OptimizationStepper):
                 flat = transitions_inside(flat, self.model_loss, Box(*region))
             except ValueError:
                 return nan
-        members = self.model_loss.member_nll(flat.to(self.model_env.device))
+        # the step as the model env takes it: its mean projected by the env's ``project`` (the unit quaternion), whether
+        # or not the likelihood is trained on the projected mean (algo.networks.model_project_likelihood)
+        members = self.model_loss.member_nll(flat.to(self.model_env.device), project=self.model_env.project)
         return float(members.mean()), float(mixture_nll(members).mean())
 
     def _fit_model(self):
