@@ -1,6 +1,11 @@
 # @package _global_
 # the soft barrier's loop on rocket (what differs from sde2d's defaults)
 algo:
+  # three random first batches (TorchRL's init_random_frames; 22 of the 24 iterations are the policy's): the
+  # first model then sees every thrust, not the first policy's narrow band. Seeds 0-2: J -107.7 / -110.8 / -107.6,
+  # 0 unsafe training episodes, the new batch's NLL at most -9.5 / -17.3 / -25.6 (without: J -108.8 / -108.8 /
+  # -109.9, 281 / 0 / 57 unsafe episodes, NLL up to 1667.9 on seed 0, in the velocities)
+  init_random_batches: 3
   networks:
     policy_features: body_frame   # position, velocity and gravity also in the body frame (sbrl.control.BodyFrameFeatures)
     # the world model (README, results: rocket): r_dot = v and the quaternion's turn as the drift's prior, a
