@@ -83,7 +83,8 @@ def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
 
 
 def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_zero(tmp_path):
-    metrics = run_training(train_config("algo.model=known", "env=rocket", "plots=false", "selection.rule=best"), tmp_path)
+    # the tuning's three random batches would leave this 2-iteration run no policy batch (refused, see below)
+    metrics = run_training(train_config("algo.model=known", "env=rocket", "plots=false", "selection.rule=best", "algo.init_random_batches=0"), tmp_path)
     assert max(metrics["bound"]["delta"]) == 0.0 and "model" not in metrics["timing"]["phases"]
     # selection.rule=best chooses among the real evaluations: 2 batches of 8 runs and 2 evaluations of 20 runs, 40 steps each
     assert metrics["real_env_steps"] == 2 * 8 * 40 + 2 * 20 * 40 and [e["real_env_steps"] for e in metrics["evaluations"]] == [1120, 2240]
@@ -197,6 +198,7 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("algo.bound.state_space_share=2", "algo.bound.state_space_share=2"),
         ("algo.bound.lr_schedule=linear", r"algo.bound.lr_schedule=.linear. is unknown; choose one of constant, cosine"),
         ("algo.init_random_batches=-1", "algo.init_random_batches=-1 is invalid"),
+        ("algo.init_random_batches=3", "algo.init_random_batches=3 leaves no batch for the policy within env.iterations=2"),
         ("algo.guide.clearance=-1", "algo.guide.clearance=-1.0 is invalid"),
         ("algo.guide.guess=random", "algo.guide.guess='random' is unknown"),
         ("algo.guide.distil_on=dreams", "algo.guide.distil_on='dreams' is unknown"),

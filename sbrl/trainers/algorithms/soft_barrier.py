@@ -196,7 +196,7 @@ class SoftBarrierAlgorithm:
         if stepper_iterations(cfg) < 1:
             raise ValueError(
                 f"algo.init_random_batches={algo.init_random_batches} leaves no batch for the policy within env.iterations={cfg.env.iterations}: "
-                "expected at most env.iterations random batches."
+                "expected at most env.iterations random batches (rocket's tuning sets 3): raise env.iterations or lower algo.init_random_batches."
             )
         init = algo.networks.policy_init
         if init is not None and not Path(init).is_file():
