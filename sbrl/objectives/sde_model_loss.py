@@ -27,7 +27,7 @@ def mixture_nll(member_nll: torch.Tensor) -> torch.Tensor:
     return math.log(member_nll.shape[0]) - torch.logsumexp(-member_nll, dim=0)
 
 
-OWN_PROJECTION = "own"  # member_nll's default: the loss's own ``project``
+_OWN_PROJECTION = object()  # member_nll's default: the loss's own ``project``
 
 
 class SDEModelLoss(KeyedInputs, LossModule):
@@ -121,7 +121,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
         self.project = project
 
 
-    def _terms(self, tensordict: TensorDictBase, beta: float = 0.0, project=OWN_PROJECTION):
+    def _terms(self, tensordict: TensorDictBase, beta: float, project):
         state, action, next_state = (self.get_input(tensordict, k) for k in ("observation", "action", "next_observation"))
         d = self.sde.state_dim
         for name, value in (("observation", state), ("next_observation", next_state)):
@@ -131,7 +131,6 @@ class SDEModelLoss(KeyedInputs, LossModule):
         check_finite("SDEModelLoss input 'action'", action)
         ensemble = isinstance(self.sde, NeuralSDEEnsemble)
         mean, std = (self.sde.member_transition if ensemble else self.sde.transition)(state, action, self.dt)
-        project = self.project if isinstance(project, str) and project == OWN_PROJECTION else project
         if project is not None:
             mean = project(mean)
         if self.sde.deterministic:
@@ -151,16 +150,18 @@ class SDEModelLoss(KeyedInputs, LossModule):
         weight = torch.poisson(torch.ones_like(flat.detach()))
         return ((weight * flat).sum(-1) / weight.sum(-1).clamp_min(1.0)).mean()
 
-    def member_nll(self, tensordict: TensorDictBase, project=OWN_PROJECTION) -> torch.Tensor:
+    def member_nll(self, tensordict: TensorDictBase, project=_OWN_PROJECTION) -> torch.Tensor:
         """Each member's per-transition NLL (summed over coordinates), ``(members, *tensordict.batch_size)`` (one SDE: a leading 1).
 
         ``project`` maps the step's mean before it is scored: by default the loss's own (``project=``
         of the constructor); pass a model env's ``project`` to score the step as that env takes it
         (``None``: unprojected).
         """
-        if project is not None and not callable(project) and not (isinstance(project, str) and project == OWN_PROJECTION):
-            raise TypeError(f"project must be a callable state -> state, None or {OWN_PROJECTION!r} (the loss's own), got {project!r}.")
-        nll = self._terms(tensordict, project=project)[0]
+        if project is _OWN_PROJECTION:
+            project = self.project
+        elif project is not None and not callable(project):
+            raise TypeError(f"project must be a callable state -> state or None (unprojected), got {project!r}.")
+        nll = self._terms(tensordict, 0.0, project)[0]
         return nll if isinstance(self.sde, NeuralSDEEnsemble) else nll.unsqueeze(0)
 
     def nll(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -189,7 +190,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
         return mixture_nll(self.member_nll(tensordict))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        nll, mean, std, next_state = self._terms(tensordict, self.beta)
+        nll, mean, std, next_state = self._terms(tensordict, self.beta, self.project)
         return TensorDict(
             {
                 "loss_model_nll": self._training_nll(nll),
