@@ -19,6 +19,38 @@ def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torc
     return 0.5 * ((x - mean) / std) ** 2 + std.log() + 0.5 * LOG_2PI
 
 
+def clustered_mean_stderr(values: torch.Tensor, clusters: torch.Tensor) -> float:
+    """The standard error of ``values.mean()`` when the values come in correlated clusters (episodes).
+
+    The cluster-robust (sandwich) estimator: with ``S_g`` the sum of cluster ``g``'s values, ``n_g``
+    its size, ``N`` the total and ``G`` the number of clusters,
+    ``se^2 = G / (G - 1) * sum_g (S_g - n_g mean)^2 / N^2``. Transitions of one episode share its
+    policy's states and are not independent, so the plain ``std / sqrt(N)`` would understate the
+    noise of a batch mean. NaN with fewer than two clusters.
+
+    Args:
+        values: ``(N,)``. clusters: ``(N,)`` integer labels (any values).
+
+    Example:
+        >>> round(clustered_mean_stderr(torch.tensor([1.0, 1.0, 3.0, 3.0]), torch.tensor([0, 0, 1, 1])), 4)
+        1.0
+        >>> clustered_mean_stderr(torch.ones(3), torch.zeros(3, dtype=torch.long))
+        nan
+    """
+    if values.ndim != 1 or clusters.shape != values.shape:
+        raise ValueError(f"values {tuple(values.shape)} and clusters {tuple(clusters.shape)} must be 1-D and of one shape.")
+    labels, index = torch.unique(clusters, return_inverse=True)
+    groups = labels.numel()
+    if groups < 2:
+        return float("nan")
+    values = values.double()
+    mean = values.mean()
+    sums = torch.zeros(groups, dtype=values.dtype, device=values.device).index_add_(0, index, values)
+    sizes = torch.zeros(groups, dtype=values.dtype, device=values.device).index_add_(0, index, torch.ones_like(values))
+    variance = groups / (groups - 1) * ((sums - sizes * mean) ** 2).sum() / values.numel() ** 2
+    return float(variance.sqrt())
+
+
 def _binom_cdf(k: int, n: int, p: float) -> float:
     if k < 0:
         return 0.0

@@ -402,6 +402,47 @@ def test_fit_model_drops_transitions_that_leave_s():
         fit_model(SDEModelLoss(NeuralSDE(1, 1), dt=0.1), outside, steps=2, state_space=spec_box)
 
 
+def test_fit_model_draws_its_recent_share_of_every_batch_from_the_newest_transitions():
+    """With recency, a fixed share of each batch comes from the buffer's newest rows (the batch just collected), the
+    rest uniformly from all of them, after the data rule; the newest data, with other dynamics here, is then fitted better."""
+
+    class Recording(SDEModelLoss):
+        def forward(self, tensordict):
+            self.seen.append(tensordict["observation"].detach().clone())
+            return super().forward(tensordict)
+
+    old = torch.linspace(-0.9, -0.01, 512).unsqueeze(-1)
+    new = torch.linspace(0.01, 0.9, 64).unsqueeze(-1)
+    outside = torch.full((32,), 50.0).unsqueeze(-1)   # newest too, but outside S: dropped first
+    s = torch.cat((old, new, outside))
+    nxt = torch.cat((old * 0.9, new * 0.5, outside))
+    data = TensorDict({"observation": s, "action": torch.zeros_like(s), ("next", "observation"): nxt}, [s.shape[0]])
+    rb = ReplayBuffer(storage=LazyTensorStorage(1000))
+    rb.extend(data)
+
+    def fit(share):
+        torch.manual_seed(0)
+        loss = Recording(NeuralSDE(1, 1, hidden=16, depth=1), dt=0.1)
+        loss.seen = []
+        fit_model(loss, rb, steps=300, batch_size=64, state_space=Box([-1.0], [1.0]), recent=96, recent_share=share)
+        drawn = torch.cat(loss.seen)
+        newest_rows = TensorDict({"observation": new, "action": torch.zeros_like(new), ("next", "observation"): new * 0.5}, [64])
+        with torch.no_grad():
+            return float((drawn > 0).float().mean()), float(loss.nll(newest_rows).mean()), float(drawn.max())
+
+    share_uniform, nll_uniform, top = fit(0.0)
+    share_recent, nll_recent, _ = fit(0.5)
+    assert top < 1.0                                                   # the rows outside S are never drawn
+    assert share_uniform == pytest.approx(64 / 576, abs=0.02)
+    assert share_recent == pytest.approx(0.5 + 0.5 * 64 / 576, abs=0.02)
+    assert nll_recent < nll_uniform
+    with pytest.raises(ValueError, match="recent_share=1.0 is invalid"):
+        fit_model(SDEModelLoss(NeuralSDE(1, 1), dt=0.1), rb, steps=1, recent=8, recent_share=1.0)
+    from sbrl.trainers import PhaseSizes
+    with pytest.raises(ValueError, match="model_recent_share"):
+        PhaseSizes(model_recent_share=-0.1)
+
+
 def test_the_model_learning_rate_restarts_every_iteration():
     from sbrl.modules import DeterministicPolicy, SoftBarrier
     from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
@@ -577,3 +618,42 @@ def test_the_newest_batch_is_scored_as_the_model_env_steps_also_when_the_likelih
         assert float(loss.member_nll(batch, project=None).mean()) == pytest.approx(unprojected, rel=1e-6)
     with pytest.raises(TypeError, match="project must be a callable"):
         loss.member_nll(batch, project="unit quaternion")
+
+
+def test_the_newest_batch_score_carries_its_standard_error_over_episodes():
+    """model/heldout_nll_stderr is the clustered standard error of the logged mean, each of the batch's episodes a cluster."""
+    from sbrl.modules import DeterministicPolicy, SoftBarrier
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from torchrl.collectors import Collector
+
+    from sbrl.stats import clustered_mean_stderr
+    from sbrl.trainers import PhaseSizes, SoftBarrierStepper
+
+    real = make("sde2d", batch_size=6, seed=0)
+    torch.manual_seed(0)
+    model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=16, depth=1), batch_size=None, seed=0)
+    policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+    rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+    rb.extend(collect_transitions(real, 300))
+    loss = SDEModelLoss(model.sde, dt=model.dt)
+    stepper = SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb,
+                                 PhaseSizes(model_steps=5, barrier_steps=1, policy_steps=1, policy_batch_size=4, imagined_episodes=4), seed=0)
+    out = stepper.step(None, None)
+    assert math.isnan(out["model/heldout_nll_stderr"])   # no batch to score
+    collector = Collector(real, None, frames_per_batch=60, total_frames=60)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.shape == torch.Size([6, 10])
+    mean, _, stderr = stepper.heldout_scores(batch)
+    with torch.no_grad():
+        per_transition = loss.nll(batch)                                         # (episodes, steps)
+    episode_means = per_transition.mean(-1)
+    assert mean == pytest.approx(float(per_transition.mean()), rel=1e-5)
+    # equal episode lengths: the clustered error is the episode means' spread over sqrt(episodes)
+    assert stderr == pytest.approx(float(episode_means.std() / math.sqrt(6)), rel=1e-4)
+    assert stderr != pytest.approx(float(per_transition.std() / math.sqrt(60)), rel=1e-2)
+    assert clustered_mean_stderr(per_transition.reshape(-1), torch.arange(60)) == pytest.approx(
+        float(per_transition.std() / math.sqrt(60)), rel=1e-4)
+    assert stepper.heldout_scores(batch.reshape(-1))[2] == pytest.approx(float(per_transition.std() / math.sqrt(60)), rel=1e-4)
+    with pytest.raises(ValueError, match="must be 1-D and of one shape"):
+        clustered_mean_stderr(per_transition, torch.arange(60))

@@ -57,6 +57,11 @@ def model_region(spec, margin: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]
     return low - margin * half, high + margin * half
 
 
+def inside_mask(data: TensorDictBase, loss: SDEModelLoss, state_space) -> torch.Tensor:
+    """The mask (``data``'s shape) of the transitions whose state and next state both lie in ``state_space``."""
+    return state_space.contains(loss.get_input(data, "observation")) & state_space.contains(loss.get_input(data, "next_observation"))
+
+
 def transitions_inside(data: TensorDictBase, loss: SDEModelLoss, state_space) -> TensorDictBase:
     """The transitions of ``data`` (flat) whose state and next state both lie in ``state_space``.
 
@@ -71,7 +76,7 @@ def transitions_inside(data: TensorDictBase, loss: SDEModelLoss, state_space) ->
         >>> transitions_inside(data, SDEModelLoss(NeuralSDE(1, 1), dt=0.1), Box([-1.0], [1.0]))["observation"]
         tensor([[0.]])
     """
-    inside = state_space.contains(loss.get_input(data, "observation")) & state_space.contains(loss.get_input(data, "next_observation"))
+    inside = inside_mask(data, loss, state_space)
     if not bool(inside.any()):
         raise ValueError(
             f"none of the {data.shape[0]} real transitions stays inside the state space S; the model has nothing "
@@ -110,6 +115,8 @@ def fit_model(
     heldout_share: float = 0.0,
     patience: int = 4,
     eval_every: int = 25,
+    recent: int = 0,
+    recent_share: float = 0.0,
 ) -> FitResult:
     """Take ``steps`` gradient steps of ``loss`` (an :class:`SDEModelLoss`) on batches from ``buffer``.
 
@@ -136,6 +143,11 @@ def fit_model(
     ``patience`` measurements without improvement the fit stops and the weights of the best one are
     restored.
 
+    Recency: with ``recent_share > 0``, that share of every batch (rounded) is drawn from the
+    newest ``recent`` transitions of the buffer (the batch the policy just collected), after the
+    rules above, and the rest from all of the training transitions: the model follows where the
+    policy goes while it keeps fitting the older data.
+
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
     would have stored the bad update.
@@ -156,6 +168,7 @@ def fit_model(
         state_box, action_box: known boxes for the inputs' normalisations (see above).
         clamp_box: the box the model's state input is clamped into (see above).
         heldout_share, patience, eval_every: early stopping (see above; share 0: none).
+        recent, recent_share: recency (see above; share 0: uniform over the buffer).
 
     Example:
         >>> from tensordict import TensorDict
@@ -177,15 +190,24 @@ def fit_model(
     if not 0 <= heldout_share < 1:
         raise ValueError(f"heldout_share={heldout_share!r} is invalid: expected a number in [0, 1) (0: no early stopping).")
     patience, eval_every = check_positive_int("patience", patience), check_positive_int("eval_every", eval_every)
-    data, heldout = None, None  # data None: batches are sampled from the buffer itself
-    if heldout_share > 0 or state_space is not None:
+    if not 0 <= recent_share < 1:
+        raise ValueError(f"recent_share={recent_share!r} is invalid: expected a number in [0, 1) (0: batches uniform over the buffer).")
+    if not (isinstance(recent, int) and recent >= 0):
+        raise ValueError(f"recent={recent!r} is invalid: expected the number of newest transitions (an integer >= 0).")
+    data, heldout, newest = None, None, None  # data None: batches are sampled from the buffer itself
+    if heldout_share > 0 or state_space is not None or (recent_share > 0 and recent > 0):
         data = buffer[:]
+        position = torch.arange(data.shape[0], device=data.device)
         if heldout_share > 0:
-            held = torch.arange(data.shape[0], device=data.device) % max(2, round(1 / heldout_share)) == 0
-            heldout, data = data[held], data[~held]
+            held = position % max(2, round(1 / heldout_share)) == 0
+            heldout, data, position = data[held], data[~held], position[~held]
         if state_space is not None:
-            data = transitions_inside(data, loss, state_space)
+            inside = inside_mask(data, loss, state_space)
+            data, position = transitions_inside(data, loss, state_space), position[inside]
             heldout = None if heldout is None else transitions_inside(heldout, loss, state_space)
+        if recent_share > 0 and recent > 0:
+            newest = (position >= len(buffer) - recent).nonzero().squeeze(-1)
+            newest = newest if newest.numel() else None
     if refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted)):
         everything: TensorDictBase = buffer[:] if data is None else data
         sde.fit_normalization(
@@ -204,8 +226,15 @@ def fit_model(
     # bar stays readable instead of writing a postfix update per step
     bar = tqdm(range(steps), desc="model", disable=not progress, leave=False, mininterval=1.0)
     best, best_state, waited = math.inf, None, 0
+    from_newest = round(recent_share * batch_size) if newest is not None else 0
     for step in bar:
-        batch = buffer.sample(batch_size) if data is None else data[torch.randint(data.shape[0], (batch_size,), device=data.device)]
+        if data is None:
+            batch = buffer.sample(batch_size)
+        else:
+            rows = torch.randint(data.shape[0], (batch_size - from_newest,), device=data.device)
+            if from_newest:
+                rows = torch.cat([rows, newest[torch.randint(newest.numel(), (from_newest,), device=data.device)]])
+            batch = data[rows]
         out = loss(batch)
         value = out["loss_model_nll"]
         v = guarded_step(optimizer, value, guard, step)

@@ -18,13 +18,14 @@ from sbrl.objectives.common import policy_action
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.sde_model_loss import SDEModelLoss, mixture_nll
 from sbrl.objectives.value_loss import ImaginedValueLoss
+from sbrl.stats import clustered_mean_stderr
 from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.guide_phase import (
     GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, imitate_tracker, plan_metrics, plan_through_model, track_plan,
 )
-from sbrl.trainers.model_phase import fit_model, model_region, transitions_inside
+from sbrl.trainers.model_phase import fit_model, inside_mask, model_region
 from sbrl.trainers.policy_phase import fit_policy
 
 
@@ -66,6 +67,9 @@ class PhaseSizes:
         model_nll_beta: the model loss's beta-NLL power (:class:`~sbrl.objectives.SDEModelLoss`'s
             ``beta``; 0, the default: the plain NLL).
         model_patience: held-out measurements (every 25 steps) without improvement before the fit stops.
+        model_recent_share: share of every model batch drawn from the newest real batch (the one the
+            policy just collected; ``fit_model``'s recency), the rest uniformly from the buffer; 0:
+            uniform.
         model_member_sampling: ``"trajectory"`` or ``"step"``: how imagined rollouts draw an
             ensemble member (``algo.networks.model_members`` > 1; :class:`~sbrl.envs.SDEModelEnv`).
         model_pessimistic: the barrier's expectation takes the worst member (ensembles only).
@@ -101,6 +105,7 @@ class PhaseSizes:
     model_normalization: str = "data"
     model_heldout_share: float = 0.0
     model_patience: int = 4
+    model_recent_share: float = 0.0
     model_nll_beta: float = 0.0
     model_member_sampling: str = "trajectory"
     model_pessimistic: bool = False
@@ -127,6 +132,8 @@ class PhaseSizes:
         check_fraction("model_lr_decay", self.model_lr_decay)
         if not (isinstance(self.model_heldout_share, (int, float)) and 0 <= self.model_heldout_share < 1):
             raise ValueError(f"model_heldout_share={self.model_heldout_share!r} is invalid: expected a number in [0, 1) (0: no early stopping).")
+        if not (isinstance(self.model_recent_share, (int, float)) and 0 <= self.model_recent_share < 1):
+            raise ValueError(f"model_recent_share={self.model_recent_share!r} is invalid: expected a number in [0, 1) (0: uniform batches).")
         if not (isinstance(self.model_nll_beta, (int, float)) and 0 <= self.model_nll_beta <= 1):
             raise ValueError(f"model_nll_beta={self.model_nll_beta!r} is invalid: expected a number in [0, 1] (0: the plain NLL).")
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
@@ -156,7 +163,8 @@ class SoftBarrierStepper(OptimizationStepper):
     extended by a ``batch_process`` hook before this runs) triggers one :meth:`step`, which
 
     1. scores the newest real batch under the current model (``model/heldout_nll``: data the model
-       has not been fitted on yet), then fits the model for ``model_steps`` likelihood steps on the
+       has not been fitted on yet; ``model/heldout_nll_stderr`` its standard error over the batch's
+       episodes), then fits the model for ``model_steps`` likelihood steps on the
        accumulated replay buffer (:func:`~sbrl.trainers.model_phase.fit_model`; only the model
        moves; the learning rate restarts each iteration and transitions leaving the model's region
        are dropped, as ``sizes`` says);
@@ -307,29 +315,39 @@ class SoftBarrierStepper(OptimizationStepper):
         return self.heldout_scores(batch)[1 if mixture else 0]
 
     @torch.no_grad()
-    def heldout_scores(self, batch: TensorDictBase | None) -> tuple[float, float]:
-        """:meth:`heldout_nll` both ways from one pass over the batch: (the members' mean NLL, the mixture's NLL)."""
-        nan = (float("nan"), float("nan"))
+    def heldout_scores(self, batch: TensorDictBase | None) -> tuple[float, float, float]:
+        """:meth:`heldout_nll` both ways from one pass over the batch, and the first one's standard error.
+
+        Returns (the members' mean NLL, the mixture's NLL, the standard error of the first over the
+        batch's episodes). A collector's batch is ``(episodes, steps)``: the error is the clustered
+        one of :func:`~sbrl.stats.clustered_mean_stderr`, each episode a cluster (a flat batch: each
+        transition its own); a rise of the logged NLL between two batches within about two of these
+        errors is what a fixed model and policy would show from one batch to the next.
+        """
+        nan = (float("nan"),) * 3
         if batch is None or not bool(self.model_loss.sde.normalization_fitted):
             return nan
         flat, region = batch.reshape(-1), self.model_region()
+        episode = torch.arange(flat.shape[0], device=flat.device) // (batch.shape[-1] if batch.ndim > 1 else 1)
         if region is not None:
-            try:
-                flat = transitions_inside(flat, self.model_loss, Box(*region))
-            except ValueError:
+            inside = inside_mask(flat, self.model_loss, Box(*region))
+            flat, episode = flat[inside], episode[inside]
+            if not flat.shape[0]:
                 return nan
         # the step as the model env takes it: its mean projected by the env's ``project`` (the unit quaternion), whether
         # or not the likelihood is trained on the projected mean (algo.networks.model_project_likelihood)
         members = self.model_loss.member_nll(flat.to(self.model_env.device), project=self.model_env.project)
-        return float(members.mean()), float(mixture_nll(members).mean())
+        stderr = clustered_mean_stderr(members.mean(0), episode.to(members.device))
+        return float(members.mean()), float(mixture_nll(members).mean()), stderr
 
-    def _fit_model(self):
+    def _fit_model(self, newest: int = 0):
         s = self.sizes
         if s.model_lr_restart:
             for group in self.model_optimizer.param_groups:
                 group["lr"] = group["initial_lr"] = s.model_lr
             self.model_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.model_optimizer, gamma=s.model_lr_decay)
-        return self.fit_model(s.model_steps, s.model_batch_size, optimizer=self.model_optimizer, scheduler=self.model_scheduler)
+        recency = {"recent": newest, "recent_share": s.model_recent_share} if s.model_recent_share > 0 else {}
+        return self.fit_model(s.model_steps, s.model_batch_size, optimizer=self.model_optimizer, scheduler=self.model_scheduler, **recency)
 
     def fit_model(self, steps: int, batch_size: int, **kwargs):
         """:func:`~sbrl.trainers.model_phase.fit_model` on the replay buffer under this loop's data rule and normalisation.
@@ -368,10 +386,10 @@ class SoftBarrierStepper(OptimizationStepper):
         s = self.sizes
         metrics = {}
         if self.model_loss is not None:  # a known model (KnownModelEnv) has no model phase
-            heldout, mixture = self.heldout_scores(sub_batch)
-            fit = self.clock.timed("model", self._fit_model)
-            metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/mse": fit.mse, "model/pred_std": fit.pred_std,
-                       "model/steps": len(fit.nll)}
+            heldout, mixture, heldout_stderr = self.heldout_scores(sub_batch)
+            fit = self.clock.timed("model", self._fit_model, 0 if sub_batch is None else sub_batch.numel())
+            metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/heldout_nll_stderr": heldout_stderr, "model/mse": fit.mse,
+                       "model/pred_std": fit.pred_std, "model/steps": len(fit.nll)}
             if self.model_env.members > 1:
                 metrics["model/heldout_nll_mixture"] = mixture
                 metrics["model/disagreement"] = self.disagreement()
