@@ -9,6 +9,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
@@ -128,7 +129,11 @@ def plot_series(ax, values: torch.Tensor, unsafe: torch.Tensor, ylabel: str, tit
 
 
 def plot_curves(history: dict[str, list[float]], keys: Sequence[str], path: str | Path) -> Path | None:
-    """One panel per logged value in ``keys`` (those present in ``history``; ``prefix*`` matches every key starting so) against its log index."""
+    """One panel per logged value in ``keys`` (those present in ``history``; ``prefix*`` matches every key starting so) against its log index.
+
+    A value whose standard error is logged beside it (``<key>_stderr``, as ``model/heldout_nll_stderr``)
+    is drawn with a band of two standard errors either side, so that a rise can be read against its noise.
+    """
     present = []
     for key in keys:
         matches = sorted(k for k in history if k.startswith(key[:-1])) if key.endswith("*") else [key]
@@ -137,7 +142,12 @@ def plot_curves(history: dict[str, list[float]], keys: Sequence[str], path: str 
         return None
     fig, axes = plt.subplots(1, len(present), figsize=(3.2 * len(present), 2.8), squeeze=False)
     for ax, key in zip(axes[0], present):
-        ax.plot(range(1, len(history[key]) + 1), history[key], marker=".")
+        x = range(1, len(history[key]) + 1)
+        ax.plot(x, history[key], marker=".")
+        stderr = history.get(f"{key}_stderr")
+        if stderr is not None and len(stderr) == len(history[key]):
+            mean, err = np.asarray(history[key], dtype=float), 2 * np.asarray(stderr, dtype=float)
+            ax.fill_between(x, mean - err, mean + err, alpha=0.3, label="2 standard errors")
         ax.set_xlabel("logged iteration")
         ax.set_title(key, fontsize=9)
     return save_figure(fig, path)

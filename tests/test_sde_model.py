@@ -657,3 +657,26 @@ def test_the_newest_batch_score_carries_its_standard_error_over_episodes():
     assert stepper.heldout_scores(batch.reshape(-1))[2] == pytest.approx(float(per_transition.std() / math.sqrt(60)), rel=1e-4)
     with pytest.raises(ValueError, match="must be 1-D and of one shape"):
         clustered_mean_stderr(per_transition, torch.arange(60))
+
+
+def test_a_checkpoint_from_before_a_loop_field_existed_resumes_and_other_sizes_are_refused_by_name():
+    from sbrl.modules import DeterministicPolicy, SoftBarrier
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from sbrl.trainers import PhaseSizes, SoftBarrierStepper
+
+    def stepper(**sizes):
+        real = make("sde2d", batch_size=4, seed=0)
+        torch.manual_seed(0)
+        model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=8, depth=1), batch_size=None, seed=0)
+        policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+        rb = ReplayBuffer(storage=LazyTensorStorage(1000))
+        return SoftBarrierStepper(SDEModelLoss(model.sde, dt=model.dt), BarrierLoss(barrier, model, policy),
+                                  SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb, PhaseSizes(**sizes), seed=0)
+
+    state = stepper().state_dict()
+    del state["sizes"]["model_recent_share"]      # written before the field existed: it ran as the default does
+    stepper().load_state_dict(state)
+    with pytest.raises(ValueError, match=r"'model_recent_share': \(0.0, 0.25\)"):
+        stepper(model_recent_share=0.25).load_state_dict(state)
+    with pytest.raises(ValueError, match=r"'policy_steps': \(40, 7\)"):
+        stepper(policy_steps=7).load_state_dict(state)

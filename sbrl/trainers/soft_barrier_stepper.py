@@ -504,9 +504,12 @@ class SoftBarrierStepper(OptimizationStepper):
         return dict(state, iteration=self.iteration, sizes=asdict(self.sizes))
 
     def load_state_dict(self, state_dict: dict) -> None:
-        if state_dict["sizes"] != asdict(self.sizes):
+        # a field the checkpoint's version did not have ran as its default does (new fields keep the old behaviour there)
+        written, current = {**asdict(PhaseSizes()), **state_dict["sizes"]}, asdict(self.sizes)
+        if written != current:
+            differ = {k: (written.get(k), current.get(k)) for k in sorted(set(written) | set(current)) if written.get(k) != current.get(k)}
             raise ValueError(
-                f"the checkpoint was written with loop sizes {state_dict['sizes']}, not {asdict(self.sizes)}; "
+                f"the checkpoint was written with other loop sizes (field: (checkpoint's, this run's)) {differ}; "
                 "resume with the configuration it was written with, or start in a new directory."
             )
         self.iteration = int(state_dict["iteration"])
