@@ -144,8 +144,9 @@ def fit_model(
     restored.
 
     Recency: with ``recent_share > 0``, that share of every batch (rounded) is drawn from the
-    newest ``recent`` transitions of the buffer (the batch the policy just collected), after the
-    rules above, and the rest from all of the training transitions: the model follows where the
+    newest ``recent`` transitions of the buffer (the batch the policy just collected: its last
+    ``recent`` rows by storage position, so a buffer that has wrapped round is not supported; the
+    loop's never does, its storage holds the whole run), after the rules above, and the rest from all of the training transitions: the model follows where the
     policy goes while it keeps fitting the older data.
 
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
