@@ -76,13 +76,18 @@ def transitions_inside(data: TensorDictBase, loss: SDEModelLoss, state_space) ->
         >>> transitions_inside(data, SDEModelLoss(NeuralSDE(1, 1), dt=0.1), Box([-1.0], [1.0]))["observation"]
         tensor([[0.]])
     """
+    return _kept_inside(data, loss, state_space)[0]
+
+
+def _kept_inside(data: TensorDictBase, loss: SDEModelLoss, state_space) -> tuple[TensorDictBase, torch.Tensor]:
+    """:func:`transitions_inside` and the mask it kept them by."""
     inside = inside_mask(data, loss, state_space)
     if not bool(inside.any()):
         raise ValueError(
             f"none of the {data.shape[0]} real transitions stays inside the state space S; the model has nothing "
             "to fit. Check the system's sets, or fit on all transitions (state_space=None)."
         )
-    return data[inside]
+    return data[inside], inside
 
 
 @dataclass
@@ -203,8 +208,8 @@ def fit_model(
             held = position % max(2, round(1 / heldout_share)) == 0
             heldout, data, position = data[held], data[~held], position[~held]
         if state_space is not None:
-            inside = inside_mask(data, loss, state_space)
-            data, position = transitions_inside(data, loss, state_space), position[inside]
+            data, inside = _kept_inside(data, loss, state_space)
+            position = position[inside]
             heldout = None if heldout is None else transitions_inside(heldout, loss, state_space)
         if recent_share > 0 and recent > 0:
             newest = (position >= len(buffer) - recent).nonzero().squeeze(-1)

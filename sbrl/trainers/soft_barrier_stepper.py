@@ -346,8 +346,8 @@ class SoftBarrierStepper(OptimizationStepper):
             for group in self.model_optimizer.param_groups:
                 group["lr"] = group["initial_lr"] = s.model_lr
             self.model_scheduler = torch.optim.lr_scheduler.ExponentialLR(self.model_optimizer, gamma=s.model_lr_decay)
-        recency = {"recent": newest, "recent_share": s.model_recent_share} if s.model_recent_share > 0 else {}
-        return self.fit_model(s.model_steps, s.model_batch_size, optimizer=self.model_optimizer, scheduler=self.model_scheduler, **recency)
+        return self.fit_model(s.model_steps, s.model_batch_size, optimizer=self.model_optimizer, scheduler=self.model_scheduler,
+                              recent=newest, recent_share=s.model_recent_share)
 
     def fit_model(self, steps: int, batch_size: int, **kwargs):
         """:func:`~sbrl.trainers.model_phase.fit_model` on the replay buffer under this loop's data rule and normalisation.
