@@ -9,9 +9,11 @@ For each policy u = -k1 s1 - k2 s2 (clipped to the action bounds): the true safe
 sbrl-train's bound settings (pinned to 1 on Su, fixed lie weight 10, --steps retraining steps,
 200 imagined rollouts, the retraining's rate annealed). Beside it, a second fresh barrier trained the same way on the plain Su gives
 the data-only bound (sbrl.certificates.data_only_bound, eps from 200 held-out real runs) and the
-grid check on a 201 x 201 grid of S. It prints each bound with its validity against the truth (a
-bound above the truth is a false certificate), Ville's condition, the vacuous flags, the grid's
-largest increase and the time.
+grid check on a 201 x 201 grid of S. Last, the barrier synthesised on a grid by value iteration
+(sbrl.certificates.grid_lower_bound: spacing 0.005 over the box of the policy's runs, 0.01 or 0.02
+where that grid would pass 600,000 nodes) and its c-martingale bound. It prints each bound with its
+validity against the truth (a bound above the truth is a false certificate), Ville's condition, the
+vacuous flags, the grid's largest increase and the times.
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ from tensordict.nn import TensorDictModule
 
 from sbrl.control import LinearFeedback
 from sbrl.envs import KnownModelEnv, make
-from sbrl.certificates import data_only_bound, grid_check
+from sbrl.certificates import data_only_bound, grid_check, grid_lower_bound
 from sbrl.evaluation import practical_lower_bound, rollout_policy
-from sbrl.modules import SoftBarrier
+from sbrl.modules import GaussianExpectation, SoftBarrier
 from sbrl.objectives import BarrierLoss
 from sbrl.trainers.barrier_phase import fit_barrier, visited_state_sampler
 
@@ -53,8 +55,9 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=1000)
     args = parser.parse_args(argv)
     print(f"torch {torch.__version__}, torch.get_num_threads() = {torch.get_num_threads()}, {args.paths} paths, {args.steps} retraining steps")
-    print("| policy | gains | true safe probability | practical | Ville | c-martingale | c | unseen | vacuous | data-only | grid: largest increase, holds | seconds |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| policy | gains | true safe probability | practical | Ville | c-martingale | c | unseen | vacuous | data-only | grid: largest increase, holds | seconds "
+          "| grid barrier: c-martingale (eta, c, nodes, converged) | seconds |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     env = make("sde2d")
     system = env.system
     for label, (k1, k2) in POLICIES.items():
@@ -73,6 +76,17 @@ def main(argv=None):
         data_only = data_only_bound(model, policy, barrier, rollout_policy(env, policy, 200, seed=7), seed=0)
         grid = grid_check(model, policy, barrier, per_side=201)
         seconds = time.perf_counter() - start
+        start = time.perf_counter()
+        for fine in (0.005, 0.01, 0.02):
+            try:
+                synthesised = grid_lower_bound(env, KnownModelEnv.from_env(env, batch_size=None, seed=0), policy, fine_spacing=fine,
+                                               expectation=GaussianExpectation(max_points=16), safe_rate=truth)
+                break
+            except ValueError as error:  # more nodes than the default max_nodes: a coarser grid where the runs go
+                if "max_nodes" not in str(error):
+                    raise
+        grid_seconds = time.perf_counter() - start
+        made = synthesised.synthesis
 
         def shown(name):
             value = getattr(bound, name)
@@ -83,7 +97,9 @@ def main(argv=None):
         vacuous = "; ".join(f"{k}: {v}" for k, v in bound.vacuous.items() if v) or "-"
         print(f"| {label} | {k1}, {k2} | {truth:.5f} | {shown('practical')} | {shown('ville')} | {shown('c_martingale')} | "
               f"{bound.c:.3g} | {bound.unseen:.3g} | {vacuous} | {data_only.bound:.4f} ({'valid' if data_only.bound <= truth else 'FALSE'}) | "
-              f"{grid.increase_max_grid:.3g}, {'holds' if grid.holds['supermartingale'] else 'fails'} | {seconds:.0f} |", flush=True)
+              f"{grid.increase_max_grid:.3g}, {'holds' if grid.holds['supermartingale'] else 'fails'} | {seconds:.0f} | "
+              f"{synthesised.c_martingale:.4f} ({'valid' if synthesised.c_martingale <= truth else 'FALSE'}; {synthesised.eta:.3g}, "
+              f"{synthesised.c:.2g}, {made['nodes']} at {fine}, {'yes' if made['converged'] else 'no'}) | {grid_seconds:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -33,8 +33,10 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from sbrl._validation import check_positive_int
-from sbrl.evaluation import c_martingale_bound, sampled_conditions
+from sbrl.evaluation import PracticalBound, barrier_bounds, c_martingale_bound, model_mismatch, sampled_conditions
+from sbrl.trainers.barrier_phase import imagined_states
 from sbrl.modules.expectation import GaussianExpectation
+from sbrl.modules.grid_barrier import GridBarrier
 from sbrl.objectives.common import masked_max, policy_action, supermartingale_increase
 
 
@@ -295,6 +297,62 @@ def grid_check(
     )
 
 
+def grid_lower_bound(
+    env, model_env, policy, axes=None, episodes: int = 200, seed: int = 0, expectation: GaussianExpectation | None = None,
+    safe_rate: float | None = None, supermartingale_tolerance: float = 1e-3, iterations: int | None = None,
+    stencil: tuple[int, int] = (5, 3), step_cost: float = 0.0, spacing: float = 0.05, fine_spacing: float = 0.005,
+    margin: float = 0.2, max_nodes: int = 600_000, progress: bool = False,
+) -> PracticalBound:
+    """The bounds of a barrier synthesised by value iteration on a grid (2-D state spaces), in place of a retrained network.
+
+    Delta and the enlarged Su as :func:`~sbrl.evaluation.practical_lower_bound`; then
+    :meth:`GridBarrier.from_value_iteration` of ``policy`` under ``model_env`` on the enlarged Su
+    (``axes``, ``iterations``, ``stencil``, ``step_cost``: see there; ``expectation`` is the rule
+    both the synthesis and the measured ``c`` use, default :class:`GaussianExpectation`). Without
+    ``axes`` the grid is ``spacing`` over S and ``fine_spacing`` over the box of ``episodes``
+    imagined runs of the policy widened by ``margin`` (where the runs go); a grid of more than
+    ``max_nodes`` nodes is refused before it is built, with its size. Then the same
+    bounds, conditions and flags as the retrained barrier gets (:func:`~sbrl.evaluation.barrier_bounds`),
+    with the c-martingale bound as the headline and the synthesis's numbers in ``synthesis``.
+
+    What it assumes: a 2-D state space and the model's one-step Gaussian step (what every bound
+    here measures c under). What it buys: the grid's barrier is a supermartingale across the jumps of
+    the probability of reaching Su, which a network cannot be: on ``sde2d`` with the true dynamics
+    and a policy that is 95% safe, the c-martingale bound of a fresh network is 0 and the grid's
+    0.859 (``tests/test_known_answer_bounds.py``). Cost: a grid fine enough for that (spacing 0.005
+    where the runs go, 379,375 nodes) took 27-47 s on one core and peaked at 4.0 GB.
+
+    Example:
+        >>> from sbrl.envs import KnownModelEnv, make
+        >>> from sbrl.control import reference_controller
+        >>> real = make("sde2d")
+        >>> model = KnownModelEnv.from_env(real, seed=0)
+        >>> bound = grid_lower_bound(real, model, reference_controller(real), spacing=0.2, fine_spacing=0.1, episodes=20)
+        >>> bound.headline, 0.0 <= bound.c_martingale <= 1.0, bound.synthesis["iterations"] <= real.horizon
+        ('c_martingale', True, True)
+    """
+    if model_env.safety_spec.state_dim != 2:
+        raise ValueError(f"grid_lower_bound covers 2-D state spaces only; this one has {model_env.safety_spec.state_dim} dimensions "
+                         "(use sbrl.evaluation.practical_lower_bound).")
+    expectation = expectation or GaussianExpectation()
+    delta = model_mismatch(env, model_env, policy, seed=seed)
+    enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
+    if axes is None:
+        states = imagined_states(enlarged.with_safety_spec(enlarged.safety_spec, seed=seed + 1), policy, episodes)
+        low, high = enlarged.safety_spec.state_box()
+        box = torch.stack((states.amin(0).cpu() - margin, states.amax(0).cpu() + margin)).clamp(low, high)
+        axes = GridBarrier.axes_for(enlarged.safety_spec, spacing, ((float(box[0, 0]), float(box[1, 0])),
+                                                                   (float(box[0, 1]), float(box[1, 1])), fine_spacing))
+    nodes = len(axes[0]) * len(axes[1])
+    if nodes > check_positive_int("max_nodes", max_nodes):
+        raise ValueError(f"the grid has {nodes} nodes, more than max_nodes={max_nodes}: give a coarser fine_spacing "
+                         f"(now {fine_spacing}), explicit axes, or a larger max_nodes (memory peaks near 10 kB a node).")
+    barrier = GridBarrier.from_value_iteration(enlarged, policy, axes, iterations=iterations, expectation=expectation,
+                                               stencil=stencil, step_cost=step_cost, progress=progress)
+    return barrier_bounds(barrier, enlarged, policy, delta, episodes=episodes, seed=seed, expectation=expectation, safe_rate=safe_rate,
+                          supermartingale_tolerance=supermartingale_tolerance, headline="c_martingale", synthesis=barrier.synthesis)
+
+
 def _step_lipschitz(model_env, policy, states: torch.Tensor) -> float:
     """The largest spectral norm of the Jacobian of ``s -> mean of the model's step under the policy`` at ``states``."""
     if not states.numel():
@@ -309,5 +367,5 @@ def _step_lipschitz(model_env, policy, states: torch.Tensor) -> float:
 
 __all__ = [
     "DataOnlyBound", "GridCheck", "ModelErrorTerm", "alive_mask", "barrier_lipschitz", "data_only_bound", "grid_check",
-    "model_error_term",
+    "grid_lower_bound", "model_error_term",
 ]

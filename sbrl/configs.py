@@ -203,7 +203,12 @@ class BoundConfig:
     Beside it, on the trained barrier and the plain Su: the data-only bound
     (:func:`~sbrl.certificates.data_only_bound`) from ``heldout_episodes`` fresh real runs of the
     selected policy (0: not computed), and on 2-D state spaces the grid check
-    (:func:`~sbrl.certificates.grid_check`) on ``grid_per_side``^2 points (0: not run).
+    (:func:`~sbrl.certificates.grid_check`) on ``grid_per_side``^2 points (0: not run). With
+    ``grid_barrier_spacing`` > 0 (2-D only) a barrier synthesised by value iteration on a grid of
+    that spacing where the policy's runs go replaces the network for one more set of bounds
+    (:func:`~sbrl.certificates.grid_lower_bound`, on the enlarged Su; refused above
+    ``grid_barrier_max_nodes``): the certificate a network cannot reach where the probability of
+    entering Su jumps. 0 (the default): not computed.
     """
 
     model_steps: int = 1000
@@ -218,6 +223,8 @@ class BoundConfig:
     loss: dict = field(default_factory=lambda: {"lie_weight": 10.0, "adaptive_lie_weight": False})
     heldout_episodes: int = 200
     grid_per_side: int = 201
+    grid_barrier_spacing: float = 0.0
+    grid_barrier_max_nodes: int = 600_000
 
 
 @dataclass

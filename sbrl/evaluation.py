@@ -31,6 +31,7 @@ from torchrl.trainers import TrainerHookBase
 
 from sbrl._validation import check_positive_int
 from sbrl.envs.safe_control_env import SafeControlEnv
+from sbrl.modules.expectation import GaussianExpectation
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.common import masked_max, supermartingale_increase
 from sbrl.stats import clopper_pearson, unseen_probability
@@ -180,8 +181,9 @@ class PracticalBound:
 
     ``ville`` is ``None`` where its condition fails (``conditions["ville"]`` says why);
     ``vacuous[name]`` is the reason a bound carries no information (S0 meets the enlarged Su, max B
-    reaches lam_u, the bound is 0), else ``None``; ``headline`` names the bound to report first and
-    ``assumptions`` what each one assumes.
+    reaches lam_u, the bound is 0), else ``None``; ``headline`` names the bound to report first,
+    ``assumptions`` what each one assumes and ``synthesis`` how the barrier was made where it was
+    not retrained (:func:`~sbrl.certificates.grid_lower_bound`).
     """
 
     delta: list[float]
@@ -200,6 +202,7 @@ class PracticalBound:
     vacuous: dict = field(default_factory=dict)
     headline: str = "practical"
     assumptions: dict = field(default_factory=lambda: dict(BOUND_ASSUMPTIONS))
+    synthesis: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -299,13 +302,33 @@ def practical_lower_bound(
     loss = BarrierLoss(retrained, enlarged, policy, seed=seed, **(loss_kwargs or {}))
     sampler = visited_state_sampler(enlarged, policy, batch_size, state_space_share=state_space_share)
     fit_barrier(loss, sampler, steps, lr=lr, progress=progress, lr_schedule=lr_schedule)
-    spec = enlarged.safety_spec
-    sampled = sampled_conditions(retrained, enlarged, policy, episodes, seed, loss.expectation)
+    return barrier_bounds(retrained, enlarged, policy, delta, episodes=episodes, seed=seed, expectation=loss.expectation,
+                          safe_rate=safe_rate, supermartingale_tolerance=supermartingale_tolerance)
+
+
+def barrier_bounds(
+    barrier, model_env, policy, delta, episodes: int = 200, seed: int = 0, expectation=None, safe_rate: float | None = None,
+    supermartingale_tolerance: float = 1e-3, headline: str = "practical", synthesis: dict | None = None,
+) -> PracticalBound:
+    """The bounds of a given barrier under ``model_env`` (Su already enlarged by ``delta``): what :func:`practical_lower_bound` reports after its retraining.
+
+    ``lam_u``, ``eta``, ``c`` and ``unseen`` from :func:`sampled_conditions` over ``episodes`` fresh
+    imagined rollouts (``expectation``'s rule for E[B(s') | s], default
+    :class:`~sbrl.modules.expectation.GaussianExpectation`), ``max_imagined`` the largest B over their
+    states; then the three bounds with their conditions, vacuity and validity against ``safe_rate``
+    as documented there. ``headline`` names the bound to report first; ``synthesis`` is carried
+    into the result (how the barrier was made).
+    """
+    if headline not in BOUND_ASSUMPTIONS:
+        raise ValueError(f"headline={headline!r} is not a bound; choose one of {sorted(BOUND_ASSUMPTIONS)}.")
+    expectation = expectation or GaussianExpectation()
+    spec = model_env.safety_spec
+    sampled = sampled_conditions(barrier, model_env, policy, episodes, seed, expectation)
     lam_u, eta, c, unseen = sampled.lam_u, sampled.eta, sampled.c, sampled.unseen
     with torch.no_grad():
-        max_imagined = float(retrained.value(sampled.states).max())
+        max_imagined = float(barrier.value(sampled.states).max())
         s0_meets_unsafe = bool(spec.is_unsafe(spec.sample_initial(8192, sampled.generator)).any())
-    horizon = int(enlarged.horizon)
+    horizon = int(model_env.horizon)
     conditions = {}
     ville = max(0.0, 1.0 - eta / lam_u - unseen)
     if c * horizon > supermartingale_tolerance:
@@ -330,7 +353,8 @@ def practical_lower_bound(
     valid = {} if safe_rate is None else {k: bool(v <= safe_rate) for k, v in bounds.items() if v is not None}
     return PracticalBound(
         delta=[float(x) for x in delta], lam_u=lam_u, eta=eta, max_imagined=max_imagined, c=c, horizon=horizon, unseen=unseen,
-        safe_rate=safe_rate, valid=valid, conditions=conditions, vacuous=vacuous, **bounds,
+        safe_rate=safe_rate, valid=valid, conditions=conditions, vacuous=vacuous, headline=headline,
+        synthesis=dict(synthesis or {}), **bounds,
     )
 
 

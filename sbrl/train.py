@@ -224,6 +224,15 @@ def format_summary(metrics: dict) -> str:
         rows.append(("grid check (all of S)", f"supermartingale {verdict}: certified c={g['c_certified']:.2g} per step (grid max "
                      f"{g['increase_max_grid']:.2g}); eta<={g['eta_certified']:.3g}, lam_u>={g['lam_u_certified']:.3g}; "
                      f"c-martingale bound on all of S {100 * g['c_martingale_certified']:.1f}% (of the model)"))
+    if "grid_barrier_bound" in metrics and "null" in metrics["grid_barrier_bound"]:
+        rows.append(("grid barrier c-martingale", "null: " + metrics["grid_barrier_bound"]["null"]))
+    elif "grid_barrier_bound" in metrics:
+        g = metrics["grid_barrier_bound"]
+        valid = "valid" if g["valid"].get("c_martingale") else "INVALID (above s_e)"
+        made = g["synthesis"]
+        rows.append(("grid barrier c-martingale", f"{100 * g['c_martingale']:.1f}%  {valid}{', vacuous: ' + g['vacuous']['c_martingale'] if g['vacuous'].get('c_martingale') else ''}  "
+                     f"(eta={g['eta']:.3g}, c={g['c']:.2g}, value iteration on {made['nodes']:,} nodes, "
+                     f"{'converged' if made['converged'] else 'not converged'}; needs Delta, as the practical bound)"))
     if "cartpole_balance" in metrics:
         c = metrics["cartpole_balance"]
         rows.append(("pole, last 10 steps", f"mean |theta| {c['last10_abs_theta_mean']:.3f}, balanced (<0.1) in {100 * c['balanced_share']:.0f}%"))

@@ -10,11 +10,15 @@ fixed) for 500 steps of 512 states.
 
 What is pinned: no certificate (Ville's, the c-martingale bound) lies above the truth, for any of the
 three; on the near-certain policy the c-martingale bound is within 0.1 of the truth; on the unsafe
-one it is at most 0.01. Not pinned, because it is not met: within 0.1 of the truth on the 0.95
-policy (the fresh barrier reads B ~ 1e-4 just outside Su's left face, where the next step enters Su
-with probability 0.5 to 0.95, so c is near 1 and the bound 0). The paper's practical bound
-(1 - max B over 200 imagined runs) is not a certificate and is not tested against the truth here:
-on the near-certain policy it reads above it.
+one it is at most 0.01. A fresh *network* does not reach within 0.1 of the truth on the 0.95 policy
+(it reads B ~ 1e-4 just outside Su's left face, where the next step enters Su with probability 0.5
+to 0.95, so c is near 1 and the bound 0): the model's probability of reaching Su jumps across the
+states whose next step lands on that face (s1 moves without noise), and a continuous barrier pays
+the jump in c. The barrier synthesised on a grid (:func:`~sbrl.certificates.grid_lower_bound`)
+builds the jump in, and that is what is pinned there: within 0.1 of the truth and never above it,
+and at most 0.01 on the unsafe policy. The paper's practical bound (1 - max B over 200 imagined
+runs) is not a certificate and is not tested against the truth here: on the near-certain policy it
+reads above it.
 
 The near-certain and the unsafe policy are also run with the retraining's ``visited_weight`` at 0.1
 (rocket's bound setting: a term that pulls B down at the visited states). Measured: c-martingale
@@ -28,9 +32,10 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from sbrl.control import LinearFeedback
+from sbrl.certificates import grid_lower_bound
 from sbrl.envs import KnownModelEnv, make
 from sbrl.evaluation import practical_lower_bound
-from sbrl.modules import SoftBarrier
+from sbrl.modules import GridBarrier, SoftBarrier
 from sbrl.modules.expectation import GaussianExpectation
 
 NEAR_CERTAIN, NEAR_095, UNSAFE = (1.0, 0.0), (1.0, 2.0), (1.0, 1.0)
@@ -93,4 +98,23 @@ def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, se
     if gain == NEAR_CERTAIN:
         assert bound.c_martingale >= truth - 0.1
     if gain == UNSAFE:
+        assert bound.c_martingale <= 0.01
+
+
+@pytest.mark.parametrize("gain, spacing", [(NEAR_095, 0.005), (UNSAFE, 0.05)])
+def test_a_grid_barrier_certifies_the_095_policy_within_01_of_the_truth_and_never_above_it(real, truths, gain, spacing):
+    # spacing 0.005 where the runs go (the 5 x 3 stencil): measured 0.859 (eta 0.124, c 1.1e-5, unseen 0.015) in 27-73 s
+    # on one core; at 0.01 it reads 0.805 (eta 0.156, c 2.3e-4), short of truth - 0.1
+    axes = GridBarrier.axes_for(real.safety_spec, 0.05, ((-2.3, 0.5), (-0.5, 2.2), spacing))
+    bound = grid_lower_bound(real, KnownModelEnv.from_env(real, seed=0), linear_policy(real.system, gain), axes=axes,
+                             expectation=GaussianExpectation(max_points=16), seed=0)
+    truth = truths[gain]
+    assert bound.delta == [0.0, 0.0] and bound.headline == "c_martingale"
+    assert bound.c_martingale <= truth, (bound.c_martingale, truth, bound.eta, bound.c, bound.synthesis)
+    if bound.ville is not None:
+        assert bound.ville <= truth
+    if gain == NEAR_095:
+        assert bound.synthesis["converged"]
+        assert bound.c_martingale >= truth - 0.1, (bound.c_martingale, truth, bound.eta, bound.c, bound.unseen)
+    else:
         assert bound.c_martingale <= 0.01

@@ -92,6 +92,22 @@ def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_ze
     assert "model_loss" not in load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["modules"]["optimization_stepper"]
 
 
+def test_the_grid_barrier_bound_is_reported_on_a_2d_system_with_its_synthesis(tmp_path):
+    from sbrl.train import format_summary
+
+    metrics = run_training(train_config("algo.bound.grid_barrier_spacing=0.1", "plots=false"), tmp_path)
+    grid = metrics["grid_barrier_bound"]
+    assert grid["headline"] == "c_martingale" and grid["delta"] == metrics["bound"]["delta"]
+    assert grid["synthesis"]["nodes"] > 61 * 61 and 0.0 <= grid["c_martingale"] <= 1.0
+    assert "c_martingale" in grid["valid"] and "grid barrier c-martingale" in format_summary(metrics)
+    assert json.loads((tmp_path / "metrics.json").read_text())["grid_barrier_bound"]["synthesis"] == grid["synthesis"]
+    # the grid's size is known only once the final policy's runs are: a grid too large is a null with its reason, not a lost run
+    small = run_training(train_config("algo.bound.grid_barrier_spacing=0.1", "algo.bound.grid_barrier_max_nodes=100", "plots=false"),
+                         tmp_path / "small")
+    assert "more than max_nodes=100" in small["grid_barrier_bound"]["null"] and small["bound"] == metrics["bound"]
+    assert "null: the grid has" in format_summary(small)
+
+
 def test_the_reference_controller_runs_through_the_app_without_data(tmp_path):
     def reference_config(*overrides):
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
@@ -202,6 +218,8 @@ def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_p
         ("algo.guide.clearance=-1", "algo.guide.clearance=-1.0 is invalid"),
         ("algo.guide.guess=random", "algo.guide.guess='random' is unknown"),
         ("algo.guide.distil_on=dreams", "algo.guide.distil_on='dreams' is unknown"),
+        ("algo.bound.grid_barrier_spacing=-0.1", "algo.bound.grid_barrier_spacing=-0.1 is invalid"),
+        ("algo.bound.grid_barrier_max_nodes=0", "algo.bound.grid_barrier_max_nodes"),
     ],
 )
 def test_impossible_config_is_rejected_before_training(tmp_path, override, message):

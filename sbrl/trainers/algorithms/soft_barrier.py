@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sbrl.configs import BarrierLossConfig
 from sbrl.envs import KnownModelEnv, SDEModelEnv
-from sbrl.certificates import data_only_bound, grid_check
+from sbrl.certificates import data_only_bound, grid_check, grid_lower_bound
 from sbrl.evaluation import ImaginedEvaluationHook, ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
 from sbrl.modules import DeterministicPolicy, NeuralSDE, NeuralSDEEnsemble, SoftBarrier, make_value_network
 from sbrl.objectives import ImaginedValueLoss, SDEModelLoss
@@ -127,7 +127,7 @@ class SoftBarrierRun(TrainingRun):
         }
 
     def certificates(self, cfg: DictConfig, bound) -> dict:
-        """The data-only bound and (2-D systems) the grid check of the trained barrier on the plain Su (``algo.bound``)."""
+        """The data-only bound and (2-D systems) the grid check of the trained barrier on the plain Su, and the grid barrier's bound (``algo.bound``)."""
         out, bound_cfg = {}, cfg.algo.bound
         expectation = self.barrier_loss_kwargs.get("expectation")
         if bound_cfg.heldout_episodes:
@@ -142,6 +142,19 @@ class SoftBarrierRun(TrainingRun):
             eta, lam_u = (out["data_only_bound"]["eta"], out["data_only_bound"]["lam_u"]) if "data_only_bound" in out else (None, None)
             check = grid_check(self.model_env, self.policy, self.barrier, bound_cfg.grid_per_side, expectation, eta=eta, lam_u=lam_u)
             out["grid_check"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in check.as_dict().items()}
+        if bound_cfg.grid_barrier_spacing and self.real_env.system.state_dim == 2:
+            try:
+                synthesised = grid_lower_bound(
+                    self.real_env, self.model_env, self.policy, episodes=bound_cfg.episodes, seed=derived_seed(cfg.seed, SeedStream.BOUND),
+                    expectation=expectation, safe_rate=bound.safe_rate, fine_spacing=bound_cfg.grid_barrier_spacing,
+                    max_nodes=bound_cfg.grid_barrier_max_nodes,
+                )
+            except ValueError as error:  # the grid's size depends on where the final policy goes: known only now
+                if "max_nodes" not in str(error):
+                    raise
+                out["grid_barrier_bound"] = {"null": f"{error} (algo.bound.grid_barrier_spacing, algo.bound.grid_barrier_max_nodes)"}
+            else:
+                out["grid_barrier_bound"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in synthesised.as_dict().items()}
         return out
 
     @torch.no_grad()
@@ -206,6 +219,11 @@ class SoftBarrierAlgorithm:
             )
         if algo.model not in ("learned", "known"):
             raise ValueError(f"algo.model={algo.model!r} is unknown; choose learned (the neural SDE) or known (the system's own step).")
+        spacing = algo.bound.grid_barrier_spacing
+        if not (isinstance(spacing, (int, float)) and spacing >= 0):
+            raise ValueError(f"algo.bound.grid_barrier_spacing={spacing!r} is invalid: expected a number >= 0 (0: no grid barrier; "
+                             "0.005 is what the sde2d known answers need).")
+        positive_int("algo.bound.grid_barrier_max_nodes", algo.bound.grid_barrier_max_nodes)
         if algo.expectation.rule not in ("quadrature", "monte_carlo"):
             raise ValueError(f"algo.expectation.rule={algo.expectation.rule!r} is unknown; choose quadrature or monte_carlo.")
         unknown = sorted(set(algo.bound.loss) - set(OmegaConf.structured(BarrierLossConfig)))
