@@ -300,8 +300,8 @@ def grid_check(
 def grid_lower_bound(
     env, model_env, policy, axes=None, episodes: int = 200, seed: int = 0, expectation: GaussianExpectation | None = None,
     safe_rate: float | None = None, supermartingale_tolerance: float = 1e-3, iterations: int | None = None,
-    stencil: tuple[int, int] = (5, 3), step_cost: float = 0.0, spacing: float = 0.05, fine_spacing: float = 0.005,
-    margin: float = 0.2, max_nodes: int = 600_000, progress: bool = False,
+    stencil: tuple[int, int] = (5, 5), step_cost: float = 0.0, spacing: float = 0.05, fine_spacing: float = 0.005,
+    margin: float = 0.2, su_margin: float = 0.5, max_nodes: int = 600_000, progress: bool = False,
 ) -> PracticalBound:
     """The bounds of a barrier synthesised by value iteration on a grid (2-D state spaces), in place of a retrained network.
 
@@ -309,9 +309,11 @@ def grid_lower_bound(
     :meth:`GridBarrier.from_value_iteration` of ``policy`` under ``model_env`` on the enlarged Su
     (``axes``, ``iterations``, ``stencil``, ``step_cost``: see there; ``expectation`` is the rule
     both the synthesis and the measured ``c`` use, default :class:`GaussianExpectation`). Without
-    ``axes`` the grid is ``spacing`` over S and ``fine_spacing`` over the box of ``episodes``
-    imagined runs of the policy widened by ``margin`` (where the runs go); a grid of more than
-    ``max_nodes`` nodes is refused before it is built, with its size. Then the same
+    ``axes`` the grid is ``spacing`` over S and ``fine_spacing`` over the smallest box that holds
+    the box of ``episodes`` imagined runs of the policy widened by ``margin`` (where the runs go)
+    and Su's box widened by ``su_margin`` (where the next-step values change fastest: a state
+    near Su whose next step can land in a coarse cell pays the coarse cell's error in c); a grid of
+    more than ``max_nodes`` nodes is refused before it is built, with its size. Then the same
     bounds, conditions and flags as the retrained barrier gets (:func:`~sbrl.evaluation.barrier_bounds`),
     with the c-martingale bound as the headline and the synthesis's numbers in ``synthesis``.
 
@@ -319,8 +321,8 @@ def grid_lower_bound(
     here measures c under). What it buys: the grid's barrier is a supermartingale across the jumps of
     the probability of reaching Su, which a network cannot be: on ``sde2d`` with the true dynamics
     and a policy that is 95% safe, the c-martingale bound of a fresh network is 0 and the grid's
-    0.859 (``tests/test_known_answer_bounds.py``). Cost: a grid fine enough for that (spacing 0.005
-    where the runs go, 379,375 nodes) took 27-47 s on one core and peaked at 4.0 GB.
+    0.857 (``tests/test_known_answer_bounds.py``). Cost: a grid fine enough for that (the default
+    spacing 0.005 where the runs go, 383,080 nodes) took about 50 s on one core and 4.2 GB.
 
     Example:
         >>> from sbrl.envs import KnownModelEnv, make
@@ -340,7 +342,13 @@ def grid_lower_bound(
     if axes is None:
         states = imagined_states(enlarged.with_safety_spec(enlarged.safety_spec, seed=seed + 1), policy, episodes)
         low, high = enlarged.safety_spec.state_box()
-        box = torch.stack((states.amin(0).cpu() - margin, states.amax(0).cpu() + margin)).clamp(low, high)
+        unsafe = enlarged.safety_spec.unsafe_set
+        su_low, su_high = unsafe.sampling_box()
+        box = torch.stack((states.amin(0).cpu() - margin, states.amax(0).cpu() + margin))
+        for k, d in enumerate(getattr(unsafe, "dims", range(2))):  # Su may bound some coordinates only
+            box[0, d] = min(float(box[0, d]), float(su_low[k]) - su_margin)
+            box[1, d] = max(float(box[1, d]), float(su_high[k]) + su_margin)
+        box = box.clamp(low, high)
         axes = GridBarrier.axes_for(enlarged.safety_spec, spacing, ((float(box[0, 0]), float(box[1, 0])),
                                                                    (float(box[0, 1]), float(box[1, 1])), fine_spacing))
     nodes = len(axes[0]) * len(axes[1])

@@ -77,7 +77,8 @@ def test_the_synthesised_barrier_is_a_supermartingale_between_its_nodes(real, sy
     expectation = GaussianExpectation(max_points=16)
     increase, _, outside = supermartingale_increase(barrier.value, model, policy, states, expectation)
     increase = increase.squeeze(-1)[outside]
-    # measured 0.0037 at the worst of 50,000 uniform states, 1.6e-4 at the 99.9th percentile (3 x 3 stencil: 0.0048, 4.9e-4); the
+    # measured 0.0030 at the worst of 50,000 uniform states, 1.5e-4 at the 99.9th percentile (5 x 3 stencil: 0.0037, 1.6e-4;
+    # 3 x 3: 0.0048, 4.9e-4); the
     # bilinear interpolant of the exact node values (no raise) pays the jump of the hitting
     # probability across the states whose next step lands on Su's left face: 0.24 (see the README)
     assert float(increase.max()) < 0.01

@@ -35,7 +35,7 @@ from sbrl.control import LinearFeedback
 from sbrl.certificates import grid_lower_bound
 from sbrl.envs import KnownModelEnv, make
 from sbrl.evaluation import practical_lower_bound
-from sbrl.modules import GridBarrier, SoftBarrier
+from sbrl.modules import SoftBarrier
 from sbrl.modules.expectation import GaussianExpectation
 
 NEAR_CERTAIN, NEAR_095, UNSAFE = (1.0, 0.0), (1.0, 2.0), (1.0, 1.0)
@@ -101,12 +101,12 @@ def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, se
         assert bound.c_martingale <= 0.01
 
 
-@pytest.mark.parametrize("gain, spacing", [(NEAR_095, 0.005), (UNSAFE, 0.05)])
-def test_a_grid_barrier_certifies_the_095_policy_within_01_of_the_truth_and_never_above_it(real, truths, gain, spacing):
-    # spacing 0.005 where the runs go (the 5 x 3 stencil): measured 0.859 (eta 0.124, c 1.1e-5, unseen 0.015) in 27-73 s
-    # on one core; at 0.01 it reads 0.805 (eta 0.156, c 2.3e-4), short of truth - 0.1
-    axes = GridBarrier.axes_for(real.safety_spec, 0.05, ((-2.3, 0.5), (-0.5, 2.2), spacing))
-    bound = grid_lower_bound(real, KnownModelEnv.from_env(real, seed=0), linear_policy(real.system, gain), axes=axes,
+@pytest.mark.parametrize("gain, fine_spacing", [(NEAR_095, 0.005), (UNSAFE, 0.05)])
+def test_a_grid_barrier_certifies_the_095_policy_within_01_of_the_truth_and_never_above_it(real, truths, gain, fine_spacing):
+    # grid_lower_bound's defaults (spacing 0.005 over the runs' box and Su's, the 5 x 5 stencil): measured 0.857
+    # (eta 0.125, c 3.7e-5, unseen 0.015) on 383,080 nodes in about 50 s on one core; with a 5 x 3 stencil 0.843 (c 1.8e-4),
+    # short of truth - 0.1
+    bound = grid_lower_bound(real, KnownModelEnv.from_env(real, seed=0), linear_policy(real.system, gain), fine_spacing=fine_spacing,
                              expectation=GaussianExpectation(max_points=16), seed=0)
     truth = truths[gain]
     assert bound.delta == [0.0, 0.0] and bound.headline == "c_martingale"

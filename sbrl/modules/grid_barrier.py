@@ -189,7 +189,7 @@ class GridBarrier(TensorDictModule):
     @torch.no_grad()
     def from_value_iteration(
         cls, model_env, policy, axes=None, iterations: int | None = None, tolerance: float = 1e-7,
-        expectation: GaussianExpectation | None = None, jump_samples: int = 9, stencil: tuple[int, int] = (5, 3),
+        expectation: GaussianExpectation | None = None, jump_samples: int = 9, stencil: tuple[int, int] = (5, 5),
         step_cost: float = 0.0, progress: bool = False,
     ) -> "GridBarrier":
         """The grid barrier of ``policy`` under ``model_env``'s step (:meth:`~sbrl.envs.SDEModelEnv.transition`), by an upper value iteration.
@@ -202,10 +202,11 @@ class GridBarrier(TensorDictModule):
         * a cell where F is smooth (every point of its ``stencil``, an ``m1 x m2`` lattice of the
           cell with its corners, sends its quadrature points into Su or out of it alike): ``F`` at
           the node plus the cell's interpolation shortfall ``max (F - bilinear of F's corner
-          values)`` over the stencil, so that B >= F on the cell up to what the stencil misses. The
-          default 5 x 3 is finer along s1 because the step moves s1 without noise on ``sde2d``:
-          F then carries B's kinks along the preimages of the node lines, which a 3 x 3 stencil
-          misses (c 2.3e-4 against 8.7e-4 for 3 x 3 at spacing 0.01);
+          values)`` over the stencil, so that B >= F on the cell up to what the stencil misses. Where
+          the step moves a coordinate without noise (``sde2d``'s s1), F carries B's kinks along
+          the preimages of the node lines, inside the cells; on ``sde2d`` at spacing 0.005 the
+          largest increase at imagined states was 4.4e-4 with 3 x 3, 1.1e-5 and 1.8e-4 with 5 x 3
+          (two grids), 2.1e-5 and 3.7e-5 with the default 5 x 5;
         * a cell that a jump of F crosses (the stencil disagrees): the largest F over a
           ``jump_samples``-square of points of the cell, so that B >= F across the jump.
 
@@ -222,9 +223,9 @@ class GridBarrier(TensorDictModule):
 
         ``axes`` default to :meth:`axes_for` of the model's spec at spacing 0.05; the measured
         numbers of ``tests/test_known_answer_bounds.py`` need 0.005 where the runs go. Memory and
-        time grow with the nodes times the stencil's points (8 per node at 5 x 3) times the rule's
-        points times 4, 8 bytes each: 380,000 nodes (sde2d, the 16-point rule) peaked at 4.0 GB and took
-        27-47 s on one core. Raises ``ValueError`` on
+        time grow with the nodes times the stencil's lattice points ((m1 - 1)(m2 - 1) per node: 16
+        at 5 x 5) times the rule's points times 4, 8 bytes each: 379,375 nodes (sde2d, the 16-point
+        rule) peaked at 4.2 GB and took 46-50 s on one core. Raises ``ValueError`` on
         a state space that is not 2-D or bad sizes.
 
         Example:
@@ -324,8 +325,10 @@ class _NextStepReader:
         self.model_env, self.policy, self.expectation, self.x1, self.x2, self.spec = model_env, policy, expectation, x1, x2, spec
 
     def compile(self, points: torch.Tensor, chunk: int = 65536) -> "_CompiledRead":
-        n2, cols, vals, into_su, patterns, width = len(self.x2), [], [], [], [], None
-        for part in points.split(chunk):
+        n2, n = len(self.x2), len(points)
+        cols = vals = into_su = patterns = None
+        width = 0
+        for start, part in zip(range(0, n, chunk), points.split(chunk)):
             state = part.to(self.model_env.device, torch.float32)
             action = self.policy(TensorDict({"observation": state}, batch_size=state.shape[:-1])).get("action")
             mean, std = self.model_env.transition(state, action)
@@ -340,26 +343,27 @@ class _NextStepReader:
                 offsets, w = torch.zeros(1, 2, dtype=torch.float64), torch.ones(1, dtype=torch.float64)
             q = mean.unsqueeze(1) + std.unsqueeze(1) * offsets  # (n, Q, 2)
             unsafe = self.spec.is_unsafe(q.float())
-            patterns.append(unsafe)
-            into_su.append((unsafe.double() * w).sum(1).float())
             (i, t), (j, u) = _locate(self.x1, q[..., 0]), _locate(self.x2, q[..., 1])
             corner = _bilinear_weights(torch.stack((t, u), -1)) * (w * ~unsafe).unsqueeze(-1)  # (n, Q, 4)
             node = torch.stack((i * n2 + j, (i + 1) * n2 + j, i * n2 + j + 1, (i + 1) * n2 + j + 1), -1)
-            if width is not None and node[0].numel() != width:
+            if cols is None:  # the rule's size fixes the entries per row (Q points x 4 corners): allocated once, filled in place
+                width = node[0].numel()
+                cols, vals = torch.empty(n * width, dtype=torch.int32), torch.empty(n * width, dtype=torch.float32)
+                into_su, patterns = torch.empty(n, dtype=torch.float32), torch.empty(n, unsafe.shape[-1], dtype=torch.bool)
+            elif node[0].numel() != width:
                 raise ValueError("the expectation's rule changed its number of points between chunks; give it a fixed rule.")
-            width = node[0].numel()
-            cols.append(node.reshape(-1).to(torch.int32))
-            vals.append(corner.reshape(-1).float())
-        # a fixed number of entries per row (Q points x 4 corners), built as CSR directly (no COO of everything),
-        # 32-bit indices where they fit: 8 bytes an entry
-        entries = len(points) * (width or 0)
+            rows = slice(start * width, (start + len(part)) * width)
+            cols[rows], vals[rows] = node.reshape(-1).to(torch.int32), corner.reshape(-1).float()
+            into_su[start:start + len(part)] = (unsafe.double() * w).sum(1).float()
+            patterns[start:start + len(part)] = unsafe
+        # CSR built directly (no COO of everything), 32-bit indices where they fit: 8 bytes an entry
+        entries = n * width
         index = torch.int32 if entries < 2**31 - 1 else torch.int64
-        crow = torch.arange(0, entries + 1, max(width or 1, 1), dtype=index)
+        crow = torch.arange(0, entries + 1, max(width, 1), dtype=index)
         with warnings.catch_warnings():  # torch's notice that sparse CSR is a beta feature
             warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-            matrix = torch.sparse_csr_tensor(crow, torch.cat(cols).to(index), torch.cat(vals), (len(points), len(self.x1) * n2),
-                                             check_invariants=False)
-        return _CompiledRead(matrix, torch.cat(into_su), torch.cat(patterns))
+            matrix = torch.sparse_csr_tensor(crow, cols.to(index), vals, (n, len(self.x1) * n2), check_invariants=False)
+        return _CompiledRead(matrix, into_su, patterns)
 
 
 class _CompiledRead:
