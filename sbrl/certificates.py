@@ -330,12 +330,19 @@ def grid_lower_bound(
         >>> real = make("sde2d")
         >>> model = KnownModelEnv.from_env(real, seed=0)
         >>> bound = grid_lower_bound(real, model, reference_controller(real), spacing=0.2, fine_spacing=0.1, episodes=20)
+        >>> grid_lower_bound(real, model, reference_controller(real), spacing=0.05, fine_spacing=0.1)
+        Traceback (most recent call last):
+        ...
+        ValueError: fine_spacing=0.1 is invalid: expected a number in (0, spacing=0.05] (the spacing where the runs go is the finer one).
         >>> bound.headline, 0.0 <= bound.c_martingale <= 1.0, bound.synthesis["iterations"] <= real.horizon
         ('c_martingale', True, True)
     """
     if model_env.safety_spec.state_dim != 2:
         raise ValueError(f"grid_lower_bound covers 2-D state spaces only; this one has {model_env.safety_spec.state_dim} dimensions "
                          "(use sbrl.evaluation.practical_lower_bound).")
+    if axes is None and not 0 < fine_spacing <= spacing:
+        raise ValueError(f"fine_spacing={fine_spacing!r} is invalid: expected a number in (0, spacing={spacing!r}] (the spacing where "
+                         "the runs go is the finer one).")
     expectation = expectation or GaussianExpectation()
     delta = model_mismatch(env, model_env, policy, seed=seed)
     enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)

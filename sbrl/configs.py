@@ -205,7 +205,8 @@ class BoundConfig:
     selected policy (0: not computed), and on 2-D state spaces the grid check
     (:func:`~sbrl.certificates.grid_check`) on ``grid_per_side``^2 points (0: not run). With
     ``grid_barrier_spacing`` > 0 (2-D only) a barrier synthesised by value iteration on a grid of
-    that spacing where the policy's runs go replaces the network for one more set of bounds
+    that spacing where the policy's runs go (0.05 or that spacing elsewhere, the coarser) replaces
+    the network for one more set of bounds
     (:func:`~sbrl.certificates.grid_lower_bound`, on the enlarged Su; refused above
     ``grid_barrier_max_nodes``): the certificate a network cannot reach where the probability of
     entering Su jumps. 0 (the default): not computed.

@@ -95,10 +95,11 @@ def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_ze
 def test_the_grid_barrier_bound_is_reported_on_a_2d_system_with_its_synthesis(tmp_path):
     from sbrl.train import format_summary
 
-    metrics = run_training(train_config("algo.bound.grid_barrier_spacing=0.1", "plots=false"), tmp_path)
+    metrics = run_training(train_config("algo.bound.grid_barrier_spacing=0.05", "plots=false"), tmp_path)
     grid = metrics["grid_barrier_bound"]
     assert grid["headline"] == "c_martingale" and grid["delta"] == metrics["bound"]["delta"]
-    assert grid["synthesis"]["nodes"] > 61 * 61 and 0.0 <= grid["c_martingale"] <= 1.0
+    assert {"iterations", "residual", "nodes", "jump_cells", "converged"} <= set(grid["synthesis"]) and grid["synthesis"]["iterations"] >= 1
+    assert grid["synthesis"]["nodes"] >= 121 * 121 and 0.0 <= grid["c_martingale"] <= 1.0  # 0.05 over S
     assert "c_martingale" in grid["valid"] and "grid barrier c-martingale" in format_summary(metrics)
     assert json.loads((tmp_path / "metrics.json").read_text())["grid_barrier_bound"]["synthesis"] == grid["synthesis"]
     # the grid's size is known only once the final policy's runs are: a grid too large is a null with its reason, not a lost run

@@ -147,6 +147,7 @@ class SoftBarrierRun(TrainingRun):
                 synthesised = grid_lower_bound(
                     self.real_env, self.model_env, self.policy, episodes=bound_cfg.episodes, seed=derived_seed(cfg.seed, SeedStream.BOUND),
                     expectation=expectation, safe_rate=bound.safe_rate, fine_spacing=bound_cfg.grid_barrier_spacing,
+                    spacing=max(0.05, bound_cfg.grid_barrier_spacing),
                     max_nodes=bound_cfg.grid_barrier_max_nodes,
                 )
             except ValueError as error:  # the grid's size depends on where the final policy goes: known only now
