@@ -301,8 +301,8 @@ def grid_lower_bound(
     env, model_env, policy, axes=None, episodes: int = 200, seed: int = 0, expectation: GaussianExpectation | None = None,
     safe_rate: float | None = None, supermartingale_tolerance: float = 1e-3, iterations: int | None = None,
     stencil: tuple[int, int] = (5, 5), step_cost: float = 0.0, spacing: float = 0.05, fine_spacing: float = 0.005,
-    margin: float = 0.2, su_margin: float = 0.5, max_nodes: int = 600_000, progress: bool = False,
-) -> PracticalBound:
+    margin: float = 0.2, su_margin: float = 0.5, max_nodes: int = 600_000, progress: bool = False, return_barrier: bool = False,
+) -> PracticalBound | tuple[PracticalBound, GridBarrier]:
     """The bounds of a barrier synthesised by value iteration on a grid (2-D state spaces), in place of a retrained network.
 
     Delta and the enlarged Su as :func:`~sbrl.evaluation.practical_lower_bound`; then
@@ -315,7 +315,8 @@ def grid_lower_bound(
     near Su whose next step can land in a coarse cell pays the coarse cell's error in c); a grid of
     more than ``max_nodes`` nodes is refused before it is built, with its size. Then the same
     bounds, conditions and flags as the retrained barrier gets (:func:`~sbrl.evaluation.barrier_bounds`),
-    with the c-martingale bound as the headline and the synthesis's numbers in ``synthesis``.
+    with the c-martingale bound as the headline and the synthesis's numbers in ``synthesis``
+    (with ``return_barrier=True``, ``(bound, barrier)``: for its level sets, or to keep).
 
     What it assumes: a 2-D state space and the model's one-step Gaussian step (what every bound
     here measures c under). What it buys: the grid's barrier is a supermartingale across the jumps of
@@ -364,8 +365,9 @@ def grid_lower_bound(
                          f"(now {fine_spacing}), explicit axes, or a larger max_nodes (memory peaks near 10 kB a node).")
     barrier = GridBarrier.from_value_iteration(enlarged, policy, axes, iterations=iterations, expectation=expectation,
                                                stencil=stencil, step_cost=step_cost, progress=progress)
-    return barrier_bounds(barrier, enlarged, policy, delta, episodes=episodes, seed=seed, expectation=expectation, safe_rate=safe_rate,
-                          supermartingale_tolerance=supermartingale_tolerance, headline="c_martingale", synthesis=barrier.synthesis)
+    bound = barrier_bounds(barrier, enlarged, policy, delta, episodes=episodes, seed=seed, expectation=expectation, safe_rate=safe_rate,
+                           supermartingale_tolerance=supermartingale_tolerance, headline="c_martingale", synthesis=barrier.synthesis)
+    return (bound, barrier) if return_barrier else bound
 
 
 def _step_lipschitz(model_env, policy, states: torch.Tensor) -> float:

@@ -95,7 +95,8 @@ def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_ze
 def test_the_grid_barrier_bound_is_reported_on_a_2d_system_with_its_synthesis(tmp_path):
     from sbrl.train import format_summary
 
-    metrics = run_training(train_config("algo.bound.grid_barrier_spacing=0.05", "plots=false"), tmp_path)
+    metrics = run_training(train_config("algo.bound.grid_barrier_spacing=0.05", "plots=true"), tmp_path)
+    assert (tmp_path / "grid_barrier.png").stat().st_size > 1000  # its level sets beside the network's
     grid = metrics["grid_barrier_bound"]
     assert grid["headline"] == "c_martingale" and grid["delta"] == metrics["bound"]["delta"]
     assert {"iterations", "residual", "nodes", "jump_cells", "converged"} <= set(grid["synthesis"]) and grid["synthesis"]["iterations"] >= 1

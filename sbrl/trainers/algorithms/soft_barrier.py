@@ -14,7 +14,7 @@ from sbrl.configs import BarrierLossConfig
 from sbrl.envs import KnownModelEnv, SDEModelEnv
 from sbrl.certificates import data_only_bound, grid_check, grid_lower_bound
 from sbrl.evaluation import ImaginedEvaluationHook, ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
-from sbrl.modules import DeterministicPolicy, NeuralSDE, NeuralSDEEnsemble, SoftBarrier, make_value_network
+from sbrl.modules import DeterministicPolicy, GridBarrier, NeuralSDE, NeuralSDEEnsemble, SoftBarrier, make_value_network
 from sbrl.objectives import ImaginedValueLoss, SDEModelLoss
 from sbrl.plotting import plot_barrier_levels, plot_series, save_figure
 from sbrl.trainers.algorithms.common import (
@@ -100,6 +100,7 @@ class SoftBarrierRun(TrainingRun):
     model_loss: SDEModelLoss = None
     replay: AccumulatingReplay = None
     barrier_loss_kwargs: dict = None
+    grid_barrier: GridBarrier | None = None  # the final measurement's, where algo.bound.grid_barrier_spacing asks for it
 
     curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/heldout_nll_mixture", "model/disagreement", "model/delta_*")
 
@@ -144,11 +145,11 @@ class SoftBarrierRun(TrainingRun):
             out["grid_check"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in check.as_dict().items()}
         if bound_cfg.grid_barrier_spacing and self.real_env.system.state_dim == 2:
             try:
-                synthesised = grid_lower_bound(
+                synthesised, self.grid_barrier = grid_lower_bound(
                     self.real_env, self.model_env, self.policy, episodes=bound_cfg.episodes, seed=derived_seed(cfg.seed, SeedStream.BOUND),
                     expectation=expectation, safe_rate=bound.safe_rate, fine_spacing=bound_cfg.grid_barrier_spacing,
                     spacing=max(0.05, bound_cfg.grid_barrier_spacing),
-                    max_nodes=bound_cfg.grid_barrier_max_nodes,
+                    max_nodes=bound_cfg.grid_barrier_max_nodes, return_barrier=True,
                 )
             except ValueError as error:  # the grid's size depends on where the final policy goes: known only now
                 if "max_nodes" not in str(error):
@@ -164,7 +165,7 @@ class SoftBarrierRun(TrainingRun):
         return imagined_states(self.model_env, self.policy, 100).reshape(100, -1, d).cpu()
 
     def plots(self, cfg: DictConfig, run_dir: Path, states: torch.Tensor, unsafe: torch.Tensor) -> list[Path]:
-        """``trajectories.png``, ``barrier.png`` (level sets on a 2-D system, B along the real runs otherwise) and ``curves.png``."""
+        """``trajectories.png``, ``barrier.png`` (level sets on a 2-D system, B along the real runs otherwise), ``grid_barrier.png`` (the grid barrier's level sets, where one was synthesised) and ``curves.png``."""
         saved = [self.trajectories_plot(cfg, run_dir, states, unsafe)]
         system = self.real_env.system
         fig, ax = plt.subplots(figsize=(5, 4))
@@ -175,6 +176,11 @@ class SoftBarrierRun(TrainingRun):
                 values = self.barrier.value(states.to(self.real_env.device)).squeeze(-1)
             plot_series(ax, values, unsafe, "B(s)", title="barrier along real trajectories")
         saved.append(save_figure(fig, run_dir / "barrier.png"))
+        if self.grid_barrier is not None:
+            fig, ax = plt.subplots(figsize=(5, 4))
+            plot_barrier_levels(ax, self.grid_barrier, system.safety_spec, names=list(system.state_names[:2]),
+                                title="grid barrier (value iteration) level sets")
+            saved.append(save_figure(fig, run_dir / "grid_barrier.png"))
         curves = self.curves_plot(run_dir)
         return saved + ([curves] if curves is not None else [])
 
