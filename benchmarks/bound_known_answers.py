@@ -26,7 +26,7 @@ from tensordict.nn import TensorDictModule
 
 from sbrl.control import LinearFeedback
 from sbrl.envs import KnownModelEnv, make
-from sbrl.certificates import data_only_bound, grid_check, grid_lower_bound
+from sbrl.certificates import GridTooLarge, data_only_bound, grid_check, grid_lower_bound
 from sbrl.evaluation import practical_lower_bound, rollout_policy
 from sbrl.modules import GaussianExpectation, SoftBarrier
 from sbrl.objectives import BarrierLoss
@@ -82,9 +82,8 @@ def main(argv=None):
                 synthesised = grid_lower_bound(env, KnownModelEnv.from_env(env, batch_size=None, seed=0), policy, fine_spacing=fine,
                                                expectation=GaussianExpectation(max_points=16), safe_rate=truth)
                 break
-            except ValueError as error:  # more nodes than the default max_nodes: a coarser grid where the runs go
-                if "max_nodes" not in str(error):
-                    raise
+            except GridTooLarge:  # more nodes than the default max_nodes: a coarser grid where the runs go
+                continue
         grid_seconds = time.perf_counter() - start
         made = synthesised.synthesis
 

@@ -33,7 +33,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from sbrl._validation import check_positive_int
-from sbrl.evaluation import PracticalBound, barrier_bounds, c_martingale_bound, model_mismatch, sampled_conditions
+from sbrl.evaluation import PracticalBound, barrier_bounds, c_martingale_bound, enlarged_by_delta, sampled_conditions
 from sbrl.trainers.barrier_phase import imagined_states
 from sbrl.modules.expectation import GaussianExpectation
 from sbrl.modules.grid_barrier import GridBarrier
@@ -297,6 +297,10 @@ def grid_check(
     )
 
 
+class GridTooLarge(ValueError):
+    """:func:`grid_lower_bound`'s refusal of a grid of more than ``max_nodes`` nodes (its message gives the size and what to change)."""
+
+
 def grid_lower_bound(
     env, model_env, policy, axes=None, episodes: int = 200, seed: int = 0, expectation: GaussianExpectation | None = None,
     safe_rate: float | None = None, supermartingale_tolerance: float = 1e-3, iterations: int | None = None,
@@ -345,8 +349,7 @@ def grid_lower_bound(
         raise ValueError(f"fine_spacing={fine_spacing!r} is invalid: expected a number in (0, spacing={spacing!r}] (the spacing where "
                          "the runs go is the finer one).")
     expectation = expectation or GaussianExpectation()
-    delta = model_mismatch(env, model_env, policy, seed=seed)
-    enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
+    delta, enlarged = enlarged_by_delta(env, model_env, policy, seed)
     if axes is None:
         states = imagined_states(enlarged.with_safety_spec(enlarged.safety_spec, seed=seed + 1), policy, episodes)
         low, high = enlarged.safety_spec.state_box()
@@ -361,7 +364,7 @@ def grid_lower_bound(
                                                                    (float(box[0, 1]), float(box[1, 1])), fine_spacing))
     nodes = len(axes[0]) * len(axes[1])
     if nodes > check_positive_int("max_nodes", max_nodes):
-        raise ValueError(f"the grid has {nodes} nodes, more than max_nodes={max_nodes}: give a coarser fine_spacing "
+        raise GridTooLarge(f"the grid has {nodes} nodes, more than max_nodes={max_nodes}: give a coarser fine_spacing "
                          f"(now {fine_spacing}), explicit axes, or a larger max_nodes (memory peaks near 10 kB a node).")
     barrier = GridBarrier.from_value_iteration(enlarged, policy, axes, iterations=iterations, expectation=expectation,
                                                stencil=stencil, step_cost=step_cost, progress=progress)
@@ -384,5 +387,5 @@ def _step_lipschitz(model_env, policy, states: torch.Tensor) -> float:
 
 __all__ = [
     "DataOnlyBound", "GridCheck", "ModelErrorTerm", "alive_mask", "barrier_lipschitz", "data_only_bound", "grid_check",
-    "grid_lower_bound", "model_error_term",
+    "GridTooLarge", "grid_lower_bound", "model_error_term",
 ]

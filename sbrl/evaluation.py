@@ -248,6 +248,12 @@ def sampled_conditions(barrier, model_env, policy, episodes: int, seed: int, exp
     return SampledConditions(lam_u, eta, c, states, generator, unseen)
 
 
+def enlarged_by_delta(env: SafeControlEnv, model_env, policy, seed: int = 0):
+    """``(delta, enlarged)``: Delta of :func:`model_mismatch` and a copy of ``model_env`` (generator seeded ``seed``) whose Su is dilated by it."""
+    delta = model_mismatch(env, model_env, policy, seed=seed)
+    return delta, model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
+
+
 def practical_lower_bound(
     env: SafeControlEnv,
     model_env,
@@ -294,8 +300,7 @@ def practical_lower_bound(
     enter Su near step 90, where none of 200 imagined runs went). The practical bound is the paper's
     and stays as it defines it.
     """
-    delta = model_mismatch(env, model_env, policy, seed=seed)
-    enlarged = model_env.with_safety_spec(model_env.safety_spec.dilated(delta.cpu()), seed=seed)
+    delta, enlarged = enlarged_by_delta(env, model_env, policy, seed)
     # a barrier pinned to 1 on Su is pinned on the enlarged Su instead
     pin = barrier.unsafe_set is not None if pin_unsafe is None else bool(pin_unsafe)
     retrained = barrier.pinned_to(enlarged.safety_spec.unsafe_set if pin else None)

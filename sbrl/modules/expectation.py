@@ -128,6 +128,25 @@ class GaussianExpectation(nn.Module):
             self._rules[k] = (points, weight)
         return self._rules[k]
 
+    def rule_offsets(self, std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The deterministic rule's standard-normal offsets over all coordinates ``(P, state_dim)`` (zero on the still ones) and weights ``(P,)``.
+
+        The next states are ``mean + std * offsets[p]``; with no noisy coordinate, one zero offset of
+        weight 1. (The Monte Carlo rule draws its own; this is the quadrature it falls back from.)
+
+        Example:
+            >>> offsets, weights = GaussianExpectation(max_points=3).rule_offsets(torch.tensor([[0.0, 1.0]]))
+            >>> offsets[:, 0].abs().max().item(), round(weights.sum().item(), 6)
+            (0.0, 1.0)
+        """
+        dims = self.noisy_dims(std)
+        if not dims:
+            return torch.zeros(1, std.shape[-1], device=std.device, dtype=std.dtype), torch.ones(1, device=std.device, dtype=std.dtype)
+        points, weights = self.standard_rule(len(dims))
+        offsets = torch.zeros(points.shape[0], std.shape[-1], device=std.device, dtype=std.dtype)
+        offsets[:, dims] = points.to(std)
+        return offsets, weights
+
     def forward(
         self, fn: Callable[[torch.Tensor], torch.Tensor], mean: torch.Tensor, std: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -150,10 +169,8 @@ class GaussianExpectation(nn.Module):
             values = fn(mean + std * z)
             stderr = values.std(0) / math.sqrt(self.samples) if self.samples > 1 else torch.full_like(values[0], float("nan"))
             return values.mean(0), stderr
-        points, weights = self.standard_rule(len(dims))
-        offsets = torch.zeros(points.shape[0], mean.shape[-1], device=mean.device, dtype=mean.dtype)
-        offsets[:, dims] = points.to(mean)
-        shape = (points.shape[0],) + (1,) * (mean.ndim - 1) + (mean.shape[-1],)
+        offsets, weights = self.rule_offsets(std)
+        shape = (offsets.shape[0],) + (1,) * (mean.ndim - 1) + (mean.shape[-1],)
         values = fn(mean + std * offsets.reshape(shape))
         w = weights.to(values).reshape((-1,) + (1,) * (values.ndim - 1))
         value = (w * values).sum(0)

@@ -333,14 +333,8 @@ class _NextStepReader:
             action = self.policy(TensorDict({"observation": state}, batch_size=state.shape[:-1])).get("action")
             mean, std = self.model_env.transition(state, action)
             mean, std = mean.cpu().double(), std.cpu().double()
-            dims = self.expectation.noisy_dims(std)
-            if dims:
-                z, w = self.expectation.standard_rule(len(dims))
-                offsets = torch.zeros(len(w), 2, dtype=torch.float64)
-                offsets[:, dims] = z.double()
-                w = w.double()
-            else:
-                offsets, w = torch.zeros(1, 2, dtype=torch.float64), torch.ones(1, dtype=torch.float64)
+            offsets, w = self.expectation.rule_offsets(std)
+            w = w.double()
             q = mean.unsqueeze(1) + std.unsqueeze(1) * offsets  # (n, Q, 2)
             unsafe = self.spec.is_unsafe(q.float())
             (i, t), (j, u) = _locate(self.x1, q[..., 0]), _locate(self.x2, q[..., 1])

@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sbrl.configs import BarrierLossConfig
 from sbrl.envs import KnownModelEnv, SDEModelEnv
-from sbrl.certificates import data_only_bound, grid_check, grid_lower_bound
+from sbrl.certificates import GridTooLarge, data_only_bound, grid_check, grid_lower_bound
 from sbrl.evaluation import ImaginedEvaluationHook, ModelMismatchHook, SafetyEvaluation, practical_lower_bound, rollout_policy
 from sbrl.modules import DeterministicPolicy, GridBarrier, NeuralSDE, NeuralSDEEnsemble, SoftBarrier, make_value_network
 from sbrl.objectives import ImaginedValueLoss, SDEModelLoss
@@ -151,9 +151,7 @@ class SoftBarrierRun(TrainingRun):
                     spacing=max(0.05, bound_cfg.grid_barrier_spacing),
                     max_nodes=bound_cfg.grid_barrier_max_nodes, return_barrier=True,
                 )
-            except ValueError as error:  # the grid's size depends on where the final policy goes: known only now
-                if "max_nodes" not in str(error):
-                    raise
+            except GridTooLarge as error:  # the grid's size depends on where the final policy goes: known only now
                 out["grid_barrier_bound"] = {"null": f"{error} (algo.bound.grid_barrier_spacing, algo.bound.grid_barrier_max_nodes)"}
             else:
                 out["grid_barrier_bound"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in synthesised.as_dict().items()}
