@@ -317,7 +317,9 @@ def grid_lower_bound(
     the box of ``episodes`` imagined runs of the policy widened by ``margin`` (where the runs go)
     and Su's box widened by ``su_margin`` (where the next-step values change fastest: a state
     near Su whose next step can land in a coarse cell pays the coarse cell's error in c); a grid of
-    more than ``max_nodes`` nodes is refused before it is built, with its size. Then the same
+    more than ``max_nodes`` nodes is refused before it is built, with its size
+    (:class:`GridTooLarge`, a ``ValueError``). The synthesis reads the expectation's deterministic
+    rule (:meth:`GaussianExpectation.rule_offsets`) also where ``expectation`` is a Monte Carlo one. Then the same
     bounds, conditions and flags as the retrained barrier gets (:func:`~sbrl.evaluation.barrier_bounds`),
     with the c-martingale bound as the headline and the synthesis's numbers in ``synthesis``
     (with ``return_barrier=True``, ``(bound, barrier)``: for its level sets, or to keep).
