@@ -204,3 +204,37 @@ def test_predictive_nll_is_the_members_mixture():
     one = SDEModelLoss(NeuralSDE(2, 1, hidden=8, depth=1), dt=0.05)
     with torch.no_grad():
         torch.testing.assert_close(one.predictive_nll(td), one.nll(td))
+
+
+def test_averaging_ends_the_fit_on_the_moving_average_of_the_iterates():
+    """average_decay d: after two steps the model holds d * theta_1 + (1 - d) * theta_2, the iterates of the same fit without averaging."""
+    _, rb = _data()
+
+    def fit(steps, decay):
+        torch.manual_seed(0)
+        sde = NeuralSDE(2, 1, hidden=8, depth=1)
+        fit_model(SDEModelLoss(sde, dt=0.1), rb, steps=steps, batch_size=32, lr=0.05, average_decay=decay)
+        return dict(sde.named_parameters())
+
+    first, second, averaged = fit(1, 0.0), fit(2, 0.0), fit(2, 0.9)
+    for name, p in averaged.items():
+        assert not torch.allclose(first[name], second[name])
+        torch.testing.assert_close(p, 0.9 * first[name] + 0.1 * second[name])
+    with pytest.raises(ValueError, match="average_decay=1.0 is invalid"):
+        fit_model(SDEModelLoss(NeuralSDE(2, 1), dt=0.1), rb, steps=1, average_decay=1.0)
+    from sbrl.trainers.soft_barrier_stepper import PhaseSizes
+
+    with pytest.raises(ValueError, match="model_average_decay"):
+        PhaseSizes(model_average_decay=-0.5)
+
+
+def test_early_stopping_with_averaging_measures_and_keeps_the_average():
+    real, rb = _data()
+    torch.manual_seed(0)
+    sde = NeuralSDE(2, 1, hidden=16, depth=1)
+    loss = SDEModelLoss(sde, dt=real.system.dt)
+    result = fit_model(loss, rb, steps=2000, batch_size=16, lr=0.05, heldout_share=0.2, patience=2, eval_every=10, average_decay=0.8)
+    assert result.stopped_at is not None and result.stopped_at < 2000
+    heldout = rb[:][torch.arange(len(rb)) % 5 == 0]
+    with torch.no_grad():
+        assert float(loss.nll(heldout).mean()) == pytest.approx(min(result.heldout_nll), rel=1e-5)

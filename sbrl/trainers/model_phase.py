@@ -11,6 +11,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
 from sbrl._validation import check_positive_int
@@ -90,6 +91,20 @@ def _kept_inside(data: TensorDictBase, loss: SDEModelLoss, state_space) -> tuple
     return data[inside], inside
 
 
+@torch.no_grad()
+def _heldout_score(loss: SDEModelLoss, heldout: TensorDictBase, weights: dict | None = None) -> float:
+    """The mean NLL of ``heldout`` under the model, or with ``weights`` loaded (its own are put back after)."""
+    if weights is None:
+        return float(loss.nll(heldout).mean())
+    sde = loss.sde
+    own = copy.deepcopy(sde.state_dict())
+    sde.load_state_dict(weights)
+    try:
+        return float(loss.nll(heldout).mean())
+    finally:
+        sde.load_state_dict(own)
+
+
 @dataclass
 class FitResult:
     """What :func:`fit_model` measured: the loss per step and the last diagnostics."""
@@ -122,6 +137,7 @@ def fit_model(
     eval_every: int = 25,
     recent: int = 0,
     recent_share: float = 0.0,
+    average_decay: float = 0.0,
 ) -> FitResult:
     """Take ``steps`` gradient steps of ``loss`` (an :class:`SDEModelLoss`) on batches from ``buffer``.
 
@@ -154,6 +170,15 @@ def fit_model(
     loop's never does, its storage holds the whole run), after the rules above, and the rest from all of the training transitions: the model follows where the
     policy goes while it keeps fitting the older data.
 
+    Averaging: with ``average_decay`` in (0, 1) the fit keeps an exponential moving average of the
+    model's parameters (TorchRL-free: :class:`torch.optim.swa_utils.AveragedModel` with
+    :func:`~torch.optim.swa_utils.get_ema_multi_avg_fn`, updated after every step) and ends by
+    loading it into the model: the fitted weights are then the mean of the last
+    ``~1 / (1 - average_decay)`` steps' instead of the last step's, which removes most of the
+    minibatch noise of where one fit happens to stop (Polyak averaging). The optimiser's state is
+    that of the raw iterates, so the next fit goes on from the average. With early stopping, the
+    average is what is measured on the held-out transitions and what is restored.
+
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
     would have stored the bad update.
@@ -175,6 +200,7 @@ def fit_model(
         clamp_box: the box the model's state input is clamped into (see above).
         heldout_share, patience, eval_every: early stopping (see above; share 0: none).
         recent, recent_share: recency (see above; share 0: uniform over the buffer).
+        average_decay: the decay of the parameters' moving average (see above; 0: none, the last step's weights).
 
     Example:
         >>> from tensordict import TensorDict
@@ -198,6 +224,8 @@ def fit_model(
     patience, eval_every = check_positive_int("patience", patience), check_positive_int("eval_every", eval_every)
     if not 0 <= recent_share < 1:
         raise ValueError(f"recent_share={recent_share!r} is invalid: expected a number in [0, 1) (0: batches uniform over the buffer).")
+    if not (isinstance(average_decay, (int, float)) and 0 <= average_decay < 1):
+        raise ValueError(f"average_decay={average_decay!r} is invalid: expected a number in [0, 1) (0: no averaging; 0.98: about the last 50 steps).")
     if not (isinstance(recent, int) and recent >= 0):
         raise ValueError(f"recent={recent!r} is invalid: expected the number of newest transitions (an integer >= 0).")
     data, heldout, newest = None, None, None  # data None: batches are sampled from the buffer itself
@@ -233,6 +261,7 @@ def fit_model(
     bar = tqdm(range(steps), desc="model", disable=not progress, leave=False, mininterval=1.0)
     best, best_state, waited = math.inf, None, 0
     from_newest = round(recent_share * batch_size) if newest is not None else 0
+    average = AveragedModel(sde, multi_avg_fn=get_ema_multi_avg_fn(average_decay)) if average_decay > 0 else None
     for step in bar:
         if data is None:
             batch = buffer.sample(batch_size)
@@ -246,20 +275,25 @@ def fit_model(
         v = guarded_step(optimizer, value, guard, step)
         if scheduler is not None:
             scheduler.step()
+        if average is not None:
+            average.update_parameters(sde)
         result.nll.append(v)
         if progress:
             bar.set_postfix(nll=f"{v:.3f}", refresh=False)
         if heldout is not None and (step + 1) % eval_every == 0:
-            with torch.no_grad():
-                score = float(loss.nll(heldout).mean())
+            weights = None if average is None else average.module.state_dict()  # what is measured and kept: the average, if any
+            score = _heldout_score(loss, heldout, weights)
             result.heldout_nll.append(score)
             if score < best:
-                best, best_state, waited = score, copy.deepcopy(sde.state_dict()), 0
+                best, best_state, waited = score, copy.deepcopy(sde.state_dict() if weights is None else weights), 0
             else:
                 waited += 1
                 if waited >= patience:
-                    sde.load_state_dict(best_state)
                     result.stopped_at = step + 1
                     break
+    if result.stopped_at is not None:
+        sde.load_state_dict(best_state)
+    elif average is not None:
+        sde.load_state_dict(average.module.state_dict())
     result.mse, result.pred_std = float(out["model_mse"]), float(out["model_pred_std"])
     return result

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
 
 from sbrl._validation import check_positive_float, check_positive_int
-from sbrl.objectives.common import total_loss
+from sbrl.objectives.common import policy_action, total_loss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.trainers.common import DivergenceGuard, guarded_step
@@ -78,3 +79,66 @@ def fit_policy(
     result.update({f"value/{k}": float(v.detach()) for k, v in value_out.items()})
     result["loss"] = value
     return result
+
+
+def action_change(policy, before: dict, states: torch.Tensor, half_range: torch.Tensor) -> float:
+    """How far ``policy`` moved from the weights ``before`` at ``states``: the root mean square over
+    states and action coordinates of the change of its action, in units of the action's half-range."""
+    with torch.no_grad():
+        now = policy_action(policy, states)
+        own = copy.deepcopy(policy.state_dict())
+        policy.load_state_dict(before)
+        then = policy_action(policy, states)
+        policy.load_state_dict(own)
+    return float((((now - then) / half_range) ** 2).mean().sqrt())
+
+
+def limit_policy_change(policy, before: dict, states: torch.Tensor, half_range: torch.Tensor, max_change: float, halvings: int = 10) -> dict:
+    """A trust region on where the data is: shrink a policy update until its action changes little at ``states``.
+
+    ``before`` is the policy's ``state_dict`` before the update. If :func:`action_change` at
+    ``states`` (the real states the model was last fitted on) exceeds ``max_change``, the
+    parameters are moved back along the update, ``theta = theta_before + alpha (theta_after -
+    theta_before)``, with ``alpha`` halved until the change is within ``max_change`` (at most
+    ``halvings`` times; after that the update is dropped, ``alpha = 0``). Parameters only: buffers
+    are left as the update left them. A policy that moves less where the model was fitted leads the
+    next real batch less far from that data, which is what the model's held-out NLL on the next
+    batch measures.
+
+    Returns ``action_change`` (before the limit), ``action_change_limited`` (after it) and ``step_scale`` (alpha).
+
+    Example:
+        >>> from sbrl.modules import DeterministicPolicy
+        >>> from sbrl.envs import make
+        >>> policy = DeterministicPolicy.from_env(make("sde2d"), hidden=8)
+        >>> before = copy.deepcopy(policy.state_dict())
+        >>> with torch.no_grad():
+        ...     for p in policy.parameters():
+        ...         _ = p.add_(0.5)
+        >>> out = limit_policy_change(policy, before, torch.randn(64, 2), torch.ones(1), max_change=0.01)
+        >>> out["action_change"] > 0.01 >= out["action_change_limited"], 0 < out["step_scale"] < 1
+        (True, True)
+    """
+    max_change = check_positive_float("max_change", max_change)
+    halvings = check_positive_int("halvings", halvings)
+    change = action_change(policy, before, states, half_range)
+    result = {"action_change": change, "action_change_limited": change, "step_scale": 1.0}
+    if change <= max_change:
+        return result
+    after = {name: p.detach().clone() for name, p in policy.named_parameters()}
+    start = {name: before[name] for name in after}
+    alpha = 1.0
+    for _ in range(halvings):
+        alpha /= 2
+        _interpolate(policy, start, after, alpha)
+        change = action_change(policy, before, states, half_range)
+        if change <= max_change:
+            return {**result, "action_change_limited": change, "step_scale": alpha}
+    _interpolate(policy, start, after, 0.0)
+    return {**result, "action_change_limited": 0.0, "step_scale": 0.0}
+
+
+@torch.no_grad()
+def _interpolate(policy, start: dict, end: dict, alpha: float) -> None:
+    for name, p in policy.named_parameters():
+        p.copy_(start[name] + alpha * (end[name] - start[name]))

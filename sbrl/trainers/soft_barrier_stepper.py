@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass
 
@@ -26,7 +27,7 @@ from sbrl.trainers.guide_phase import (
     GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, imitate_tracker, plan_metrics, plan_through_model, track_plan,
 )
 from sbrl.trainers.model_phase import fit_model, inside_mask, model_region
-from sbrl.trainers.policy_phase import fit_policy
+from sbrl.trainers.policy_phase import action_change, fit_policy, limit_policy_change
 
 
 @dataclass
@@ -70,6 +71,11 @@ class PhaseSizes:
         model_recent_share: share of every model batch drawn from the newest real batch (the one the
             policy just collected; ``fit_model``'s recency), the rest uniformly from the buffer; 0:
             uniform.
+        model_average_decay: the decay of the moving average of the model's parameters over each
+            fit, which the fit ends on (:func:`~sbrl.trainers.model_phase.fit_model`'s
+            ``average_decay``; 0, the default: the last step's weights). On a rocket run's last
+            checkpoint, 0.98 scored a fresh batch of the final policy 1.7-1.9 nats lower after one
+            fit (three seeds: -57.5 to -58.5 against -55.7 to -56.8).
         model_member_sampling: ``"trajectory"`` or ``"step"``: how imagined rollouts draw an
             ensemble member (``algo.networks.model_members`` > 1; :class:`~sbrl.envs.SDEModelEnv`).
         model_pessimistic: the barrier's expectation takes the worst member (ensembles only).
@@ -83,6 +89,11 @@ class PhaseSizes:
         policy_batch_size: imagined rollouts (start states from S0) per policy step.
         policy_lr: Adam learning rate of the policy.
         policy_grad_clip: largest gradient norm of a policy step.
+        policy_max_action_change: a trust region on the policy phase (0, the default: none): after
+            the phase, the update is shrunk until the policy's action at the newest real batch's
+            states (inside the model's region) changes by at most this root mean square, in action
+            half-ranges (:func:`~sbrl.trainers.policy_phase.limit_policy_change`). The change is
+            logged either way (``policy/action_change``, and ``policy/step_scale`` with the region).
         policy_bootstrap: ``False`` (default): each policy step rolls out ``algo.policy.horizon``
             steps (the full horizon by default) from S0 and sums the rewards. ``True``: the
             bootstrapped phase: short rollouts of ``algo.policy.horizon`` steps whose return is
@@ -107,6 +118,7 @@ class PhaseSizes:
     model_patience: int = 4
     model_recent_share: float = 0.0
     model_nll_beta: float = 0.0
+    model_average_decay: float = 0.0
     model_member_sampling: str = "trajectory"
     model_pessimistic: bool = False
     barrier_steps: int = 200
@@ -119,6 +131,7 @@ class PhaseSizes:
     policy_batch_size: int = 64
     policy_lr: float = 3e-3
     policy_grad_clip: float = 10.0
+    policy_max_action_change: float = 0.0
     policy_bootstrap: bool = False
     policy_initial_share: float = 1.0
     policy_replay_share: float = 0.0
@@ -134,6 +147,11 @@ class PhaseSizes:
             raise ValueError(f"model_heldout_share={self.model_heldout_share!r} is invalid: expected a number in [0, 1) (0: no early stopping).")
         if not (isinstance(self.model_recent_share, (int, float)) and 0 <= self.model_recent_share < 1):
             raise ValueError(f"model_recent_share={self.model_recent_share!r} is invalid: expected a number in [0, 1) (0: uniform batches).")
+        if not (isinstance(self.policy_max_action_change, (int, float)) and self.policy_max_action_change >= 0):
+            raise ValueError(f"policy_max_action_change={self.policy_max_action_change!r} is invalid: expected a number >= 0 "
+                             "(0: no trust region; 0.05: at most 5% of the action's half-range, root mean square).")
+        if not (isinstance(self.model_average_decay, (int, float)) and 0 <= self.model_average_decay < 1):
+            raise ValueError(f"model_average_decay={self.model_average_decay!r} is invalid: expected a number in [0, 1) (0: no averaging).")
         if not (isinstance(self.model_nll_beta, (int, float)) and 0 <= self.model_nll_beta <= 1):
             raise ValueError(f"model_nll_beta={self.model_nll_beta!r} is invalid: expected a number in [0, 1] (0: the plain NLL).")
         if not (isinstance(self.model_region_margin, (int, float)) and self.model_region_margin >= 0):
@@ -182,7 +200,9 @@ class SoftBarrierStepper(OptimizationStepper):
        through the model just refitted on it (at most ``guide.replans`` times);
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
        (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen), and with
-       ``sizes.policy_bootstrap`` the value after each of them (``value_loss``),
+       ``sizes.policy_bootstrap`` the value after each of them (``value_loss``); with
+       ``sizes.policy_max_action_change`` the update is then shrunk into its trust region at the
+       newest real batch's states (:func:`~sbrl.trainers.policy_phase.limit_policy_change`),
 
     and returns the phases' last diagnostics, which the trainer logs (the guided phase's as ``guide/*``). The random streams of
     iteration ``k`` are re-seeded from ``(seed, k)`` first, so a run resumed from a checkpoint draws
@@ -363,7 +383,7 @@ class SoftBarrierStepper(OptimizationStepper):
             state_box=spec.state_box() if known else None,
             action_box=(self.model_env.action_low, self.model_env.action_high) if known else None,
             clamp_box=region, refit_state_input=s.model_normalization == "data_each_iteration",
-            heldout_share=s.model_heldout_share, patience=s.model_patience,
+            heldout_share=s.model_heldout_share, patience=s.model_patience, average_decay=s.model_average_decay,
             **kwargs,
         )
 
@@ -453,13 +473,31 @@ class SoftBarrierStepper(OptimizationStepper):
                 replay_states=replayed, replay_share=s.policy_replay_share, uniform_from="initial",
             )
         if not (guided or tracking) or self.guide.policy_phase:
+            before = copy.deepcopy(policy.state_dict())
             policy_out = self.clock.timed(
                 "policy", fit_policy, self.policy_loss, self.policy_optimizer, s.policy_steps, s.policy_batch_size, s.policy_grad_clip,
                 self.explode_factor, starts, self.value_loss, self.value_optimizer,
             )
             metrics.update({f"policy/{k}": v for k, v in policy_out.items()})
+            metrics.update(self._trust_region(policy, before, sub_batch))
         self.iteration += 1
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
+
+    def _trust_region(self, policy, before: dict, batch: TensorDictBase | None) -> dict:
+        """The policy's action change at the newest real batch's states, and the trust region's limit on it (``policy_max_action_change``)."""
+        if batch is None:
+            return {}
+        states = batch.reshape(-1).get("observation").to(self.model_env.device)
+        region = self.model_region()
+        if region is not None:
+            states = states[Box(*region).contains(states)]
+        if not states.shape[0]:
+            return {}
+        half = (self.model_env.action_high - self.model_env.action_low) / 2
+        if not self.sizes.policy_max_action_change:
+            return {"policy/action_change": action_change(policy, before, states, half)}
+        out = limit_policy_change(policy, before, states, half, self.sizes.policy_max_action_change)
+        return {f"policy/{k}": v for k, v in out.items()}
 
     def _fit_barrier(self, policy, metrics: dict) -> None:
         """The barrier phase: ``barrier_steps`` on states the policy visits in imagination, S and the replay; its numbers into ``metrics``."""
