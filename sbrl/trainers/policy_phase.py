@@ -93,37 +93,37 @@ def action_change(policy, before: dict, states: torch.Tensor, half_range: torch.
     return float((((now - then) / half_range) ** 2).mean().sqrt())
 
 
-def limit_policy_change(policy, before: dict, states: torch.Tensor, half_range: torch.Tensor, max_change: float, halvings: int = 10) -> dict:
-    """A trust region on where the data is: shrink a policy update until its action changes little at ``states``.
+def shrink_update(policy, before: dict, measure: Callable[[], float], limit: float, halvings: int = 10) -> dict:
+    """A trust region by backtracking: shrink a policy update along itself until ``measure()`` is at most ``limit``.
 
-    ``before`` is the policy's ``state_dict`` before the update. If :func:`action_change` at
-    ``states`` (the real states the model was last fitted on) exceeds ``max_change``, the
-    parameters are moved back along the update, ``theta = theta_before + alpha (theta_after -
-    theta_before)``, with ``alpha`` halved until the change is within ``max_change`` (at most
-    ``halvings`` times; after that the update is dropped, ``alpha = 0``). Parameters only: buffers
-    are left as the update left them. A policy that moves less where the model was fitted leads the
-    next real batch less far from that data, which is what the model's held-out NLL on the next
-    batch measures.
+    ``before`` is the policy's ``state_dict`` before the update; ``measure`` reads the policy as it
+    stands (how far the update took it, or where it leads). If ``measure()`` exceeds ``limit``,
+    the parameters are moved back along the update, ``theta = theta_before + alpha (theta_after -
+    theta_before)``, with ``alpha`` halved until ``measure() <= limit`` (at most ``halvings``
+    times; after that the update is dropped, ``alpha = 0``). Parameters only: buffers are left as
+    the update left them.
 
-    Returns ``action_change`` (before the limit), ``action_change_limited`` (after it) and ``step_scale`` (alpha).
+    Returns ``measure`` (of the whole update), ``measure_limited`` (of the update kept; for a
+    dropped one, ``measure()`` at ``before``) and ``step_scale`` (alpha).
 
-    Example:
+    Example (the action change at some states at most 0.01, :func:`action_change`):
         >>> from sbrl.modules import DeterministicPolicy
         >>> from sbrl.envs import make
         >>> policy = DeterministicPolicy.from_env(make("sde2d"), hidden=8)
-        >>> before = copy.deepcopy(policy.state_dict())
+        >>> before, states = copy.deepcopy(policy.state_dict()), torch.randn(64, 2)
         >>> with torch.no_grad():
         ...     for p in policy.parameters():
         ...         _ = p.add_(0.5)
-        >>> out = limit_policy_change(policy, before, torch.randn(64, 2), torch.ones(1), max_change=0.01)
-        >>> out["action_change"] > 0.01 >= out["action_change_limited"], 0 < out["step_scale"] < 1
+        >>> out = shrink_update(policy, before, lambda: action_change(policy, before, states, torch.ones(1)), limit=0.01)
+        >>> out["measure"] > 0.01 >= out["measure_limited"], 0 < out["step_scale"] < 1
         (True, True)
     """
-    max_change = check_positive_float("max_change", max_change)
+    if not limit >= 0:
+        raise ValueError(f"limit={limit!r} is invalid: expected a number >= 0 that measure() must not exceed.")
     halvings = check_positive_int("halvings", halvings)
-    change = action_change(policy, before, states, half_range)
-    result = {"action_change": change, "action_change_limited": change, "step_scale": 1.0}
-    if change <= max_change:
+    value = float(measure())
+    result = {"measure": value, "measure_limited": value, "step_scale": 1.0}
+    if value <= limit:
         return result
     after = {name: p.detach().clone() for name, p in policy.named_parameters()}
     start = {name: before[name] for name in after}
@@ -131,11 +131,11 @@ def limit_policy_change(policy, before: dict, states: torch.Tensor, half_range: 
     for _ in range(halvings):
         alpha /= 2
         _interpolate(policy, start, after, alpha)
-        change = action_change(policy, before, states, half_range)
-        if change <= max_change:
-            return {**result, "action_change_limited": change, "step_scale": alpha}
+        value = float(measure())
+        if value <= limit:
+            return {**result, "measure_limited": value, "step_scale": alpha}
     _interpolate(policy, start, after, 0.0)
-    return {**result, "action_change_limited": 0.0, "step_scale": 0.0}
+    return {**result, "measure_limited": float(measure()), "step_scale": 0.0}
 
 
 @torch.no_grad()

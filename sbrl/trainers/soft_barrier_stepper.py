@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import asdict, dataclass
+from typing import Optional
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -27,7 +28,7 @@ from sbrl.trainers.guide_phase import (
     GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, imitate_tracker, plan_metrics, plan_through_model, track_plan,
 )
 from sbrl.trainers.model_phase import fit_model, inside_mask, model_region
-from sbrl.trainers.policy_phase import action_change, fit_policy, limit_policy_change
+from sbrl.trainers.policy_phase import action_change, fit_policy, shrink_update
 
 
 @dataclass
@@ -92,8 +93,17 @@ class PhaseSizes:
         policy_max_action_change: a trust region on the policy phase (0, the default: none): after
             the phase, the update is shrunk until the policy's action at the newest real batch's
             states (inside the model's region) changes by at most this root mean square, in action
-            half-ranges (:func:`~sbrl.trainers.policy_phase.limit_policy_change`). The change is
+            half-ranges (:func:`~sbrl.trainers.policy_phase.shrink_update` on
+            :func:`~sbrl.trainers.policy_phase.action_change`). The change is
             logged either way (``policy/action_change``, and ``policy/step_scale`` with the region).
+        policy_max_disagreement_rise: a trust region in the model's own terms (``None``, the
+            default: none; ensembles only): after the phase, the update is shrunk until the
+            members' disagreement along the updated policy's imagined runs (``model/disagreement``'s
+            measure, 64 runs from S0) is at most ``1 +`` this times the policy's before the update,
+            both read with the same start states, members and noise; 0: no rise at all. The policy
+            then moves only where the model is as sure as where it was
+            (:func:`~sbrl.trainers.policy_phase.shrink_update`; logged as
+            ``policy/disagreement_before``, ``policy/disagreement_after`` and ``policy/step_scale``).
         policy_bootstrap: ``False`` (default): each policy step rolls out ``algo.policy.horizon``
             steps (the full horizon by default) from S0 and sums the rewards. ``True``: the
             bootstrapped phase: short rollouts of ``algo.policy.horizon`` steps whose return is
@@ -132,6 +142,7 @@ class PhaseSizes:
     policy_lr: float = 3e-3
     policy_grad_clip: float = 10.0
     policy_max_action_change: float = 0.0
+    policy_max_disagreement_rise: Optional[float] = None
     policy_bootstrap: bool = False
     policy_initial_share: float = 1.0
     policy_replay_share: float = 0.0
@@ -150,6 +161,9 @@ class PhaseSizes:
         if not (isinstance(self.policy_max_action_change, (int, float)) and self.policy_max_action_change >= 0):
             raise ValueError(f"policy_max_action_change={self.policy_max_action_change!r} is invalid: expected a number >= 0 "
                              "(0: no trust region; 0.05: at most 5% of the action's half-range, root mean square).")
+        rise = self.policy_max_disagreement_rise
+        if rise is not None and not (isinstance(rise, (int, float)) and rise >= 0):
+            raise ValueError(f"policy_max_disagreement_rise={rise!r} is invalid: expected a number >= 0 (0: no rise; 0.1: 10%) or null (no region).")
         if not (isinstance(self.model_average_decay, (int, float)) and 0 <= self.model_average_decay < 1):
             raise ValueError(f"model_average_decay={self.model_average_decay!r} is invalid: expected a number in [0, 1) (0: no averaging).")
         if not (isinstance(self.model_nll_beta, (int, float)) and 0 <= self.model_nll_beta <= 1):
@@ -201,8 +215,8 @@ class SoftBarrierStepper(OptimizationStepper):
     3. updates the policy for ``policy_steps`` steps by backpropagation through the model
        (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen), and with
        ``sizes.policy_bootstrap`` the value after each of them (``value_loss``); with
-       ``sizes.policy_max_action_change`` the update is then shrunk into its trust region at the
-       newest real batch's states (:func:`~sbrl.trainers.policy_phase.limit_policy_change`),
+       ``sizes.policy_max_action_change`` or ``sizes.policy_max_disagreement_rise`` the update is
+       then shrunk into its trust region (:func:`~sbrl.trainers.policy_phase.shrink_update`),
 
     and returns the phases' last diagnostics, which the trainer logs (the guided phase's as ``guide/*``). The random streams of
     iteration ``k`` are re-seeded from ``(seed, k)`` first, so a run resumed from a checkpoint draws
@@ -275,6 +289,11 @@ class SoftBarrierStepper(OptimizationStepper):
         self.explode_factor = check_positive_float("explode_factor", explode_factor)
         self.model_env = barrier_loss.model_env
         s = self.sizes
+        if s.policy_max_disagreement_rise is not None and int(getattr(self.model_env, "members", 1)) < 2:
+            raise ValueError(
+                f"policy_max_disagreement_rise={s.policy_max_disagreement_rise!r} needs an ensemble model (members > 1), but the "
+                f"model env has {getattr(self.model_env, 'members', 1)}; set algo.networks.model_members, or leave the region off (null)."
+            )
         self.model_optimizer = self.model_scheduler = None
         if model_loss is not None:
             self.model_optimizer = torch.optim.Adam(model_loss.sde.parameters(), lr=s.model_lr)
@@ -484,20 +503,34 @@ class SoftBarrierStepper(OptimizationStepper):
         return TensorDict({k: torch.tensor(float(v)) for k, v in metrics.items()}, batch_size=[])
 
     def _trust_region(self, policy, before: dict, batch: TensorDictBase | None) -> dict:
-        """The policy's action change at the newest real batch's states, and the trust region's limit on it (``policy_max_action_change``)."""
-        if batch is None:
-            return {}
-        states = batch.reshape(-1).get("observation").to(self.model_env.device)
+        """The policy's action change at the newest real batch's states, and the trust regions' limits on the update (``sizes``)."""
+        s, out = self.sizes, {}
+        states = None if batch is None else batch.reshape(-1).get("observation").to(self.model_env.device)
         region = self.model_region()
-        if region is not None:
+        if states is not None and region is not None:
             states = states[Box(*region).contains(states)]
-        if not states.shape[0]:
-            return {}
         half = (self.model_env.action_high - self.model_env.action_low) / 2
-        if not self.sizes.policy_max_action_change:
-            return {"policy/action_change": action_change(policy, before, states, half)}
-        out = limit_policy_change(policy, before, states, half, self.sizes.policy_max_action_change)
-        return {f"policy/{k}": v for k, v in out.items()}
+        if states is not None and states.shape[0]:
+            out["policy/action_change"] = action_change(policy, before, states, half)
+            if s.policy_max_action_change:
+                limited = shrink_update(policy, before, lambda: action_change(policy, before, states, half), s.policy_max_action_change)
+                out.update({"policy/action_change_limited": limited["measure_limited"], "policy/step_scale": limited["step_scale"]})
+        if s.policy_max_disagreement_rise is not None:
+            noise = self.model_env.rng.get_state()
+
+            def measure() -> float:  # the same start states, members and noise for every policy read
+                self.model_env.rng.set_state(noise)
+                return self.disagreement()
+
+            updated = copy.deepcopy(policy.state_dict())
+            policy.load_state_dict(before)
+            base = measure()
+            policy.load_state_dict(updated)
+            limited = shrink_update(policy, before, measure, (1 + s.policy_max_disagreement_rise) * base)
+            out.update({"policy/disagreement_before": base, "policy/disagreement_after": limited["measure_limited"],
+                        "policy/disagreement_update": limited["measure"],
+                        "policy/step_scale": limited["step_scale"] * out.get("policy/step_scale", 1.0)})
+        return out
 
     def _fit_barrier(self, policy, metrics: dict) -> None:
         """The barrier phase: ``barrier_steps`` on states the policy visits in imagination, S and the replay; its numbers into ``metrics``."""
