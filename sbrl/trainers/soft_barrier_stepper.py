@@ -76,7 +76,9 @@ class PhaseSizes:
             fit, which the fit ends on (:func:`~sbrl.trainers.model_phase.fit_model`'s
             ``average_decay``; 0, the default: the last step's weights). On a rocket run's last
             checkpoint, 0.98 scored a fresh batch of the final policy 1.7-1.9 nats lower after one
-            fit (three seeds: -57.5 to -58.5 against -55.7 to -56.8).
+            fit (three seeds: -57.5 to -58.5 against -55.7 to -56.8); in the loop (rocket seed 0,
+            ensemble of 5) its second policy batch scored 32.3 against -36.3 without, so it is not
+            in a tuning.
         model_member_sampling: ``"trajectory"`` or ``"step"``: how imagined rollouts draw an
             ensemble member (``algo.networks.model_members`` > 1; :class:`~sbrl.envs.SDEModelEnv`).
         model_pessimistic: the barrier's expectation takes the worst member (ensembles only).
