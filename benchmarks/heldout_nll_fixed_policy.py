@@ -6,7 +6,8 @@
 ``model/heldout_nll`` is the NLL of each new real batch under the model before the model is fitted
 on it; the world-model issue asks that it not grow while the policy moves. This measures what the
 series does when the policy does *not* move: it restores the run from its checkpoint (model,
-optimiser, replay buffer, policy), then ``--batches`` times collects a fresh batch of the run's
+optimiser, replay buffer, policy; the config is the run's command line, ``.hydra/overrides.yaml``,
+composed with today's defaults), then ``--batches`` times collects a fresh batch of the run's
 final policy through the loop's own collection policy (its exploration noise included), scores it
 exactly as the loop does (``SoftBarrierStepper.heldout_scores``: the step as the model env takes it,
 inside the model's region, its standard error clustered by episode) and fits the model on the grown
@@ -26,11 +27,12 @@ import time
 from pathlib import Path
 
 import torch
+from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from sbrl.train import build_run
+from sbrl.train import CONFIG_DIR, build_run
 from sbrl.trainers.algorithms.common import exploration_policy
 
 
@@ -42,10 +44,12 @@ def main() -> None:
     args = parser.parse_args()
     if args.batches < 2:
         parser.error(f"--batches={args.batches} is invalid: expected at least 2 (a rise needs two batches).")
-    config = args.run_dir / ".hydra" / "config.yaml"
-    if not config.is_file():
-        parser.error(f"{args.run_dir} holds no .hydra/config.yaml: pass the directory sbrl-train wrote (hydra.run.dir).")
-    cfg = OmegaConf.load(config)
+    overrides = args.run_dir / ".hydra" / "overrides.yaml"
+    if not overrides.is_file():
+        parser.error(f"{args.run_dir} holds no .hydra/overrides.yaml: pass the directory sbrl-train wrote (hydra.run.dir).")
+    # the run's command line composed with today's config, so a run written before a config key existed still builds
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train", overrides=list(OmegaConf.load(overrides)))
     if cfg.algo.name != "soft_barrier" or cfg.algo.model != "learned":
         parser.error(f"{args.run_dir} is a {cfg.algo.name} run (model: {cfg.algo.get('model')}): this needs a soft-barrier run "
                      "with a learned model (algo.model=learned).")
