@@ -98,6 +98,7 @@ class PhaseSizes:
             half-ranges (:func:`~sbrl.trainers.policy_phase.shrink_update` on
             :func:`~sbrl.trainers.policy_phase.action_change`). The change is
             logged either way (``policy/action_change``, and ``policy/step_scale`` with the region).
+            On rocket at 0.025 the first policy phase (a change of 0.59) was cut to 1/64 of itself.
         policy_max_disagreement_rise: a trust region in the model's own terms (``None``, the
             default: none; ensembles only): after the phase, the update is shrunk until the
             members' disagreement along the updated policy's imagined runs (``model/disagreement``'s
@@ -106,6 +107,9 @@ class PhaseSizes:
             then moves only where the model is as sure as where it was
             (:func:`~sbrl.trainers.policy_phase.shrink_update`; logged as
             ``policy/disagreement_before``, ``policy/disagreement_after`` and ``policy/step_scale``).
+            On rocket seed 0 (ensemble of 5, disagreement weight 1) it kept the held-out NLL falling
+            but slowed the policy: at 0 the updates were cut to 1/8-1/16 and J stalled at -150 by
+            the seventh iteration, at 0.1 J was -131 at the tenth (without: -113); not in a tuning.
         policy_bootstrap: ``False`` (default): each policy step rolls out ``algo.policy.horizon``
             steps (the full horizon by default) from S0 and sums the rewards. ``True``: the
             bootstrapped phase: short rollouts of ``algo.policy.horizon`` steps whose return is

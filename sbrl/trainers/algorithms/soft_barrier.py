@@ -295,7 +295,9 @@ class SoftBarrierAlgorithm:
         barrier_loss = instantiate(algo.barrier)(barrier, model_env, policy, expectation=expectation, seed=derived_seed(cfg.seed, SeedStream.BARRIER_LOSS))
         sizes = PhaseSizes(**algo.loop)
         value = make_value_network(model_env, net.value_hidden, net.value_depth).to(device) if sizes.policy_bootstrap else None
-        policy_loss = instantiate(algo.policy)(policy, barrier, model_env, expectation=expectation, value_network=value)
+        # the known model is one exact model: the members' disagreement is 0 there, so a tuning's penalty of it is 0 too
+        known = {"disagreement_weight": 0.0} if algo.model == "known" else {}
+        policy_loss = instantiate(algo.policy)(policy, barrier, model_env, expectation=expectation, value_network=value, **known)
         value_loss = None if value is None else ImaginedValueLoss(value, gamma=policy_loss.gamma, lmbda=policy_loss.lmbda)
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
         total_frames = frames_per_batch * cfg.env.iterations
