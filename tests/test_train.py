@@ -84,7 +84,9 @@ def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
 
 def test_the_known_model_mode_trains_without_a_model_phase_and_measures_delta_zero(tmp_path):
     # the tuning's three random batches would leave this 2-iteration run no policy batch (refused, see below)
-    metrics = run_training(train_config("algo.model=known", "env=rocket", "plots=false", "selection.rule=best", "algo.init_random_batches=0"), tmp_path)
+    # an ensemble tuning's disagreement penalty is 0 on the one exact model (not refused as on one NeuralSDE)
+    metrics = run_training(train_config("algo.model=known", "env=rocket", "plots=false", "selection.rule=best", "algo.init_random_batches=0",
+                                        "algo.networks.model_members=5", "algo.policy.disagreement_weight=1"), tmp_path)
     assert max(metrics["bound"]["delta"]) == 0.0 and "model" not in metrics["timing"]["phases"]
     # selection.rule=best chooses among the real evaluations: 2 batches of 8 runs and 2 evaluations of 20 runs, 40 steps each
     assert metrics["real_env_steps"] == 2 * 8 * 40 + 2 * 20 * 40 and [e["real_env_steps"] for e in metrics["evaluations"]] == [1120, 2240]
