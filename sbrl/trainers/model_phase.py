@@ -171,7 +171,7 @@ def fit_model(
     policy goes while it keeps fitting the older data.
 
     Averaging: with ``average_decay`` in (0, 1) the fit keeps an exponential moving average of the
-    model's parameters (TorchRL-free: :class:`torch.optim.swa_utils.AveragedModel` with
+    model's parameters (torch's :class:`~torch.optim.swa_utils.AveragedModel` with
     :func:`~torch.optim.swa_utils.get_ema_multi_avg_fn`, updated after every step) and ends by
     loading it into the model: the fitted weights are then the mean of the last
     ``~1 / (1 - average_decay)`` steps' instead of the last step's, which removes most of the

@@ -108,8 +108,9 @@ class PhaseSizes:
             (:func:`~sbrl.trainers.policy_phase.shrink_update`; logged as
             ``policy/disagreement_before``, ``policy/disagreement_after`` and ``policy/step_scale``).
             On rocket seed 0 (ensemble of 5, disagreement weight 1) it kept the held-out NLL falling
-            but slowed the policy: at 0 the updates were cut to 1/8-1/16 and J stalled at -150 by
-            the seventh iteration, at 0.1 J was -131 at the tenth (without: -113); not in a tuning.
+            but slowed the policy: at 0 the updates were cut to 1/8-1/16 and J stalled at -150 at
+            the eighth evaluation (without: -116.7), at 0.1 J was -131 at the eleventh (without:
+            -112.6); not in a tuning.
         policy_bootstrap: ``False`` (default): each policy step rolls out ``algo.policy.horizon``
             steps (the full horizon by default) from S0 and sums the rewards. ``True``: the
             bootstrapped phase: short rollouts of ``algo.policy.horizon`` steps whose return is
