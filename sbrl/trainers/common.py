@@ -12,9 +12,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import enum
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 
 import torch
 
@@ -131,3 +133,24 @@ def guarded_step(
         torch.nn.utils.clip_grad_norm_(parameters, max_norm)
     optimizer.step()
     return value
+
+
+@contextlib.contextmanager
+def weights_loaded(module: torch.nn.Module, state_dict: dict) -> Iterator[torch.nn.Module]:
+    """Within the block ``module`` holds ``state_dict``; its own weights are put back after.
+
+    Example:
+        >>> net = torch.nn.Linear(1, 1)
+        >>> own, zeros = net.weight.clone(), {k: torch.zeros_like(v) for k, v in net.state_dict().items()}
+        >>> with weights_loaded(net, zeros):
+        ...     float(net(torch.ones(1)))
+        0.0
+        >>> torch.equal(net.weight, own)
+        True
+    """
+    own = copy.deepcopy(module.state_dict())
+    module.load_state_dict(state_dict)
+    try:
+        yield module
+    finally:
+        module.load_state_dict(own)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ from tqdm.auto import tqdm
 
 from sbrl._validation import check_positive_int
 from sbrl.objectives.sde_model_loss import SDEModelLoss
-from sbrl.trainers.common import DivergenceGuard, guarded_step
+from sbrl.trainers.common import DivergenceGuard, guarded_step, weights_loaded
 
 
 def collect_transitions(env: EnvBase, frames: int, policy=None) -> TensorDictBase:
@@ -94,15 +95,8 @@ def _kept_inside(data: TensorDictBase, loss: SDEModelLoss, state_space) -> tuple
 @torch.no_grad()
 def _heldout_score(loss: SDEModelLoss, heldout: TensorDictBase, weights: dict | None = None) -> float:
     """The mean NLL of ``heldout`` under the model, or with ``weights`` loaded (its own are put back after)."""
-    if weights is None:
+    with contextlib.nullcontext() if weights is None else weights_loaded(loss.sde, weights):
         return float(loss.nll(heldout).mean())
-    sde = loss.sde
-    own = copy.deepcopy(sde.state_dict())
-    sde.load_state_dict(weights)
-    try:
-        return float(loss.nll(heldout).mean())
-    finally:
-        sde.load_state_dict(own)
 
 
 @dataclass

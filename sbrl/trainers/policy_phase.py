@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 
 import torch
@@ -12,7 +11,7 @@ from sbrl._validation import check_positive_float, check_positive_int
 from sbrl.objectives.common import policy_action, total_loss
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
 from sbrl.objectives.value_loss import ImaginedValueLoss
-from sbrl.trainers.common import DivergenceGuard, guarded_step
+from sbrl.trainers.common import DivergenceGuard, guarded_step, weights_loaded
 
 
 def fit_policy(
@@ -86,10 +85,8 @@ def action_change(policy, before: dict, states: torch.Tensor, half_range: torch.
     states and action coordinates of the change of its action, in units of the action's half-range."""
     with torch.no_grad():
         now = policy_action(policy, states)
-        own = copy.deepcopy(policy.state_dict())
-        policy.load_state_dict(before)
-        then = policy_action(policy, states)
-        policy.load_state_dict(own)
+        with weights_loaded(policy, before):
+            then = policy_action(policy, states)
     return float((((now - then) / half_range) ** 2).mean().sqrt())
 
 
@@ -107,6 +104,7 @@ def shrink_update(policy, before: dict, measure: Callable[[], float], limit: flo
     dropped one, ``measure()`` at ``before``) and ``step_scale`` (alpha).
 
     Example (the action change at some states at most 0.01, :func:`action_change`):
+        >>> import copy
         >>> from sbrl.modules import DeterministicPolicy
         >>> from sbrl.envs import make
         >>> policy = DeterministicPolicy.from_env(make("sde2d"), hidden=8)

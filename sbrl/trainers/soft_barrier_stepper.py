@@ -23,7 +23,7 @@ from sbrl.objectives.value_loss import ImaginedValueLoss
 from sbrl.stats import clustered_mean_stderr
 from sbrl.trainers.accounting import PhaseClock, unsafe_episodes
 from sbrl.trainers.barrier_phase import fit_barrier, imagined_states, visited_state_sampler
-from sbrl.trainers.common import SeedStream, derived_seed
+from sbrl.trainers.common import SeedStream, derived_seed, weights_loaded
 from sbrl.trainers.guide_phase import (
     GuideConfig, GuidedCollectionPolicy, guide_policy, imagined_labels, imitate_tracker, plan_metrics, plan_through_model, track_plan,
 )
@@ -529,10 +529,8 @@ class SoftBarrierStepper(OptimizationStepper):
                 self.model_env.rng.set_state(noise)
                 return self.disagreement()
 
-            updated = copy.deepcopy(policy.state_dict())
-            policy.load_state_dict(before)
-            base = measure()
-            policy.load_state_dict(updated)
+            with weights_loaded(policy, before):
+                base = measure()
             limited = shrink_update(policy, before, measure, (1 + s.policy_max_disagreement_rise) * base)
             out.update({"policy/disagreement_before": base, "policy/disagreement_after": limited["measure_limited"],
                         "policy/disagreement_update": limited["measure"],
