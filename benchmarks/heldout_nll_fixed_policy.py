@@ -16,8 +16,10 @@ averaging). The policy, barrier and checkpoint are left untouched (nothing is wr
 
 A rise of the series here is the fit's own noise (where one fit of ``model_steps`` steps ends) plus
 the batch's, with no distribution shift at all: a rise of the loop's series of that size is what a
-fixed policy shows too. It prints each batch's NLL, its standard error and the change, the rises
-(count and largest), the real env steps collected and the time, with torch.get_num_threads().
+fixed policy shows too. It prints each batch's NLL, its standard error and the change, the NLL's
+parts (``heldout_scores``' gap to the true density on the noisy coordinates, with its error and
+change, and the NLL on the noise-free ones), the rises of the NLL and of the gap (count and
+largest), the real env steps collected and the time, with torch.get_num_threads().
 """
 
 from __future__ import annotations
@@ -66,9 +68,10 @@ def main() -> None:
     collection = exploration_policy(run.policy, real.action_spec, float(cfg.algo.exploration_std))
     print(f"{args.run_dir}: {cfg.env.real.name}, seed {cfg.seed}; {old.shape[0]:,} replayed transitions; policy fixed; "
           f"{args.batches} batches of {run.frames_per_batch:,} steps; torch threads {torch.get_num_threads()}")
-    print("| batch | NLL before its fit | standard error | change |")
-    print("|---|---|---|---|")
-    scores, start = [], time.perf_counter()
+    print("| batch | NLL before its fit | standard error | change | gap to the true density (noisy coordinates) | its standard error "
+          "| change | NLL on the noise-free coordinates |")
+    print("|---|---|---|---|---|---|---|---|")
+    scores, gaps, start = [], [], time.perf_counter()
     for k in range(args.batches):
         real.set_seed(args.seed * 100_003 + k)
         collector = Collector(real, collection, frames_per_batch=run.frames_per_batch, total_frames=run.frames_per_batch)
@@ -76,17 +79,22 @@ def main() -> None:
             batch = next(iter(collector))
         finally:
             collector.shutdown()
-        nll, _, stderr = stepper.heldout_scores(batch)
+        score = stepper.heldout_scores(batch)
+        nll, gap = score["heldout_nll"], score["heldout_nll_gap"]
         change = "" if not scores else f"{nll - scores[-1]:+.2f}"
+        gap_change = "" if not gaps else f"{gap - gaps[-1]:+.2f}"
         scores.append(nll)
-        print(f"| {k} | {nll:.2f} | {stderr:.3f} | {change} |", flush=True)
+        gaps.append(gap)
+        print(f"| {k} | {nll:.2f} | {score['heldout_nll_stderr']:.3f} | {change} | {gap:.3f} | {score['heldout_nll_gap_stderr']:.3f} "
+              f"| {gap_change} | {score['heldout_nll_noise_free']:.2f} |", flush=True)
         buffer.extend(batch.reshape(-1))
         torch.manual_seed(args.seed * 100_003 + k)
         stepper._fit_model(batch.numel())
-    rises = [b - a for a, b in zip(scores, scores[1:]) if b > a]
-    print(f"rises: {len(rises)} of {len(scores) - 1} steps, largest {max(rises, default=0.0):.2f} nats; "
-          f"first {scores[0]:.2f}, last {scores[-1]:.2f}; {args.batches * run.frames_per_batch:,} real env steps; "
-          f"{time.perf_counter() - start:.0f} s")
+    for name, series in (("NLL", scores), ("gap", gaps)):
+        rises = [b - a for a, b in zip(series, series[1:]) if b > a]
+        print(f"{name} rises: {len(rises)} of {len(series) - 1} steps, largest {max(rises, default=0.0):.2f} nats; "
+              f"first {series[0]:.2f}, last {series[-1]:.2f}")
+    print(f"{args.batches * run.frames_per_batch:,} real env steps; {time.perf_counter() - start:.0f} s")
 
 
 if __name__ == "__main__":

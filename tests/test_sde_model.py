@@ -644,7 +644,8 @@ def test_the_newest_batch_score_carries_its_standard_error_over_episodes():
     batch = next(iter(collector))
     collector.shutdown()
     assert batch.shape == torch.Size([6, 10])
-    mean, _, stderr = stepper.heldout_scores(batch)
+    scores = stepper.heldout_scores(batch)
+    mean, stderr = scores["heldout_nll"], scores["heldout_nll_stderr"]
     with torch.no_grad():
         per_transition = loss.nll(batch)                                         # (episodes, steps)
     episode_means = per_transition.mean(-1)
@@ -654,7 +655,7 @@ def test_the_newest_batch_score_carries_its_standard_error_over_episodes():
     assert stderr != pytest.approx(float(per_transition.std() / math.sqrt(60)), rel=1e-2)
     assert clustered_mean_stderr(per_transition.reshape(-1), torch.arange(60)) == pytest.approx(
         float(per_transition.std() / math.sqrt(60)), rel=1e-4)
-    assert stepper.heldout_scores(batch.reshape(-1))[2] == pytest.approx(float(per_transition.std() / math.sqrt(60)), rel=1e-4)
+    assert stepper.heldout_scores(batch.reshape(-1))["heldout_nll_stderr"] == pytest.approx(float(per_transition.std() / math.sqrt(60)), rel=1e-4)
     with pytest.raises(ValueError, match="must be 1-D and of one shape"):
         clustered_mean_stderr(per_transition, torch.arange(60))
 
@@ -680,3 +681,51 @@ def test_a_checkpoint_from_before_a_loop_field_existed_resumes_and_other_sizes_a
         stepper(model_recent_share=0.25).load_state_dict(state)
     with pytest.raises(ValueError, match=r"'policy_steps': \(40, 7\)"):
         stepper(policy_steps=7).load_state_dict(state)
+
+
+def test_the_newest_batch_score_splits_into_the_gap_to_the_true_density_and_the_noise_free_rest():
+    """With the real system, model/heldout_nll_gap is the model's NLL on the noisy coordinates less the true density's
+    (it falls towards 0 as the model learns), and model/heldout_nll_noise_free the rest of model/heldout_nll."""
+    from sbrl.control import reference_controller
+    from sbrl.modules import DeterministicPolicy, SoftBarrier
+    from sbrl.objectives import BarrierLoss, SoftBarrierPolicyLoss
+    from sbrl.trainers import PhaseSizes, SoftBarrierStepper
+
+    real = make("sde2d", batch_size=8, seed=0)
+    system = real.system
+    assert system.noisy_dims == (1,)
+    torch.manual_seed(0)
+    model = SDEModelEnv.from_env(real, NeuralSDE(2, 1, hidden=32, depth=2), batch_size=None, seed=0)
+    policy, barrier = DeterministicPolicy.from_env(real, hidden=8), SoftBarrier.from_spec(real.safety_spec, hidden=8)
+    rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+    controller = reference_controller(real)
+    rb.extend(collect_transitions(real, 8000, policy=controller))
+    loss = SDEModelLoss(model.sde, dt=model.dt)
+    batch = collect_transitions(real, 800, policy=controller)
+    gaps = []
+    for steps in (5, 300):
+        stepper = SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb,
+                                     PhaseSizes(model_steps=steps, barrier_steps=1, policy_steps=1, policy_batch_size=4, imagined_episodes=4),
+                                     seed=0, true_system=system)
+        out = stepper.step(None, None)
+        assert math.isnan(out["model/heldout_nll_gap"]) and math.isnan(out["model/heldout_nll_noise_free"])   # no batch to score
+        scores = stepper.heldout_scores(batch)
+        with torch.no_grad():
+            per = loss.member_nll(batch, coordinates=True)[0]                      # (transitions, 2): s1 without noise, s2 with
+            true = system.transition_nll(batch["observation"], batch["action"], batch["next", "observation"])[:, 0]
+        assert scores["heldout_nll_gap"] == pytest.approx(float((per[:, 1] - true).mean()), rel=1e-5)
+        assert scores["heldout_nll_noise_free"] == pytest.approx(float(per[:, 0].mean()), rel=1e-5)
+        assert scores["heldout_nll"] == pytest.approx(scores["heldout_nll_noise_free"] + scores["heldout_nll_gap"] + float(true.mean()), rel=1e-5)
+        gaps.append(scores["heldout_nll_gap"])
+    # the expected KL divergence from the truth: large for a barely fitted model, near 0 for a fitted one
+    # (measured: 1.50 after 5 steps, 0.012 after 300), while the NLL keeps falling on the noise-free s1
+    assert gaps[0] > 1.0 and 0 <= gaps[1] < 0.05, gaps
+    plain = SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb,
+                               PhaseSizes(model_steps=1, barrier_steps=1, policy_steps=1, policy_batch_size=4, imagined_episodes=4), seed=0)
+    assert sorted(plain.heldout_scores(batch)) == ["heldout_nll", "heldout_nll_mixture", "heldout_nll_stderr"]
+    with pytest.raises(TypeError, match="true_system must be a sbrl.envs.ControlSystem"):
+        SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb,
+                           true_system=real)
+    with pytest.raises(ValueError, match="true_system has 4 state coordinates but the model 2"):
+        SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb,
+                           true_system=make("cartpole").system)

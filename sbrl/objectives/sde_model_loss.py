@@ -135,11 +135,11 @@ class SDEModelLoss(KeyedInputs, LossModule):
             mean = project(mean)
         if self.sde.deterministic:
             unit = self.sde.diffusion_scale * math.sqrt(self.dt)
-            nll = 0.5 * (((next_state - mean) / unit) ** 2).sum(-1)
+            nll = 0.5 * ((next_state - mean) / unit) ** 2
         else:
             nll = gaussian_nll(next_state, mean, std)
-            nll = (nll if beta == 0 else nll * std.detach() ** (2 * beta)).sum(-1)
-        return nll, mean, std, next_state                       # nll (E, *batch) for an ensemble
+            nll = nll if beta == 0 else nll * std.detach() ** (2 * beta)
+        return nll, mean, std, next_state                       # nll per coordinate, (E, *batch, d) for an ensemble
 
     def _training_nll(self, nll: torch.Tensor) -> torch.Tensor:
         if not isinstance(self.sde, NeuralSDEEnsemble):
@@ -150,18 +150,29 @@ class SDEModelLoss(KeyedInputs, LossModule):
         weight = torch.poisson(torch.ones_like(flat.detach()))
         return ((weight * flat).sum(-1) / weight.sum(-1).clamp_min(1.0)).mean()
 
-    def member_nll(self, tensordict: TensorDictBase, project=_OWN_PROJECTION) -> torch.Tensor:
+    def member_nll(self, tensordict: TensorDictBase, project=_OWN_PROJECTION, coordinates: bool = False) -> torch.Tensor:
         """Each member's per-transition NLL (summed over coordinates), ``(members, *tensordict.batch_size)`` (one SDE: a leading 1).
 
         ``project`` maps the step's mean before it is scored: by default the loss's own (``project=``
         of the constructor); pass a model env's ``project`` to score the step as that env takes it
-        (``None``: unprojected).
+        (``None``: unprojected). ``coordinates=True`` leaves the coordinates unsummed (a trailing
+        dimension of ``state_dim``): the density is a diagonal Gaussian, so the NLL is their sum.
+
+        Example:
+            >>> from sbrl.modules import NeuralSDE
+            >>> loss = SDEModelLoss(NeuralSDE(2, 1, hidden=8, depth=1), dt=0.1)
+            >>> td = TensorDict({"observation": torch.randn(5, 2), "action": torch.randn(5, 1),
+            ...                  ("next", "observation"): torch.randn(5, 2)}, batch_size=[5])
+            >>> per = loss.member_nll(td, coordinates=True)
+            >>> per.shape, bool(torch.allclose(per.sum(-1), loss.member_nll(td)))
+            (torch.Size([1, 5, 2]), True)
         """
         if project is _OWN_PROJECTION:
             project = self.project
         elif project is not None and not callable(project):
             raise TypeError(f"project must be a callable state -> state or None (unprojected), got {project!r}.")
         nll = self._terms(tensordict, 0.0, project)[0]
+        nll = nll if coordinates else nll.sum(-1)
         return nll if isinstance(self.sde, NeuralSDEEnsemble) else nll.unsqueeze(0)
 
     def nll(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -193,7 +204,7 @@ class SDEModelLoss(KeyedInputs, LossModule):
         nll, mean, std, next_state = self._terms(tensordict, self.beta, self.project)
         return TensorDict(
             {
-                "loss_model_nll": self._training_nll(nll),
+                "loss_model_nll": self._training_nll(nll.sum(-1)),
                 "model_mse": ((next_state - mean) ** 2).mean().detach(),
                 "model_pred_std": std.mean().detach(),
             },

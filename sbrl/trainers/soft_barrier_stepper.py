@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Optional
@@ -15,6 +16,7 @@ from torchrl.trainers import OptimizationStepper
 from sbrl._validation import check_fraction, check_positive_float, check_positive_int
 from sbrl.control.trajectory import TrajectoryTracker
 from sbrl.envs.sets import Box
+from sbrl.envs.system import ControlSystem
 from sbrl.objectives.barrier_loss import BarrierLoss
 from sbrl.objectives.common import policy_action
 from sbrl.objectives.policy_loss import SoftBarrierPolicyLoss
@@ -248,6 +250,10 @@ class SoftBarrierStepper(OptimizationStepper):
         iterations (int, optional): the run's length (``env.iterations``); at its last iteration a
             tracker still collecting (after a replan, ``guide.replans``) is distilled on the labels
             it has collected.
+        true_system (ControlSystem, optional): the real system, where a simulator gives it: only
+            for the diagnostics of :meth:`heldout_scores` (``model/heldout_nll_gap``, the model's
+            NLL of the newest batch less the true density's, and ``model/heldout_nll_noise_free``);
+            nothing the loop learns reads it.
 
     Example:
         >>> from torchrl.data import LazyTensorStorage
@@ -280,6 +286,7 @@ class SoftBarrierStepper(OptimizationStepper):
         guide: GuideConfig | None = None,
         collection: GuidedCollectionPolicy | None = None,
         iterations: int | None = None,
+        true_system: ControlSystem | None = None,
     ):
         for name, value, cls in (
             ("model_loss", model_loss, (SDEModelLoss, type(None))),
@@ -335,6 +342,12 @@ class SoftBarrierStepper(OptimizationStepper):
         if iterations is not None:
             check_positive_int("iterations", iterations)
         self.iterations = iterations
+        if not isinstance(true_system, (ControlSystem, type(None))):
+            raise TypeError(f"true_system must be a sbrl.envs.ControlSystem (the real env's .system) or None, got {type(true_system).__name__}.")
+        if true_system is not None and model_loss is not None and true_system.state_dim != model_loss.sde.state_dim:
+            raise ValueError(f"true_system has {true_system.state_dim} state coordinates but the model {model_loss.sde.state_dim}; "
+                             "pass the system the real env steps (real_env.system).")
+        self.true_system = true_system
 
     def _reseed(self) -> None:
         k = self.iteration
@@ -358,33 +371,63 @@ class SoftBarrierStepper(OptimizationStepper):
         (:meth:`~sbrl.objectives.SDEModelLoss.predictive_nll`; the loop logs it as
         ``model/heldout_nll_mixture``).
         """
-        return self.heldout_scores(batch)[1 if mixture else 0]
+        return self.heldout_scores(batch)["heldout_nll" + ("_mixture" if mixture else "")]
 
     @torch.no_grad()
-    def heldout_scores(self, batch: TensorDictBase | None) -> tuple[float, float, float]:
-        """:meth:`heldout_nll` both ways from one pass over the batch, and the first one's standard error.
+    def heldout_scores(self, batch: TensorDictBase | None) -> dict[str, float]:
+        """:meth:`heldout_nll` both ways from one pass over the batch, their standard error, and with ``true_system`` the NLL's parts.
 
-        Returns (the members' mean NLL, the mixture's NLL, the standard error of the first over the
-        batch's episodes). A collector's batch is ``(episodes, steps)``: the error is the clustered
-        one of :func:`~sbrl.stats.clustered_mean_stderr`, each episode a cluster (a flat batch: each
-        transition its own); a rise of the logged NLL between two batches within about two of these
-        errors is what a fixed model and policy would show from one batch to the next.
+        Returns, keyed as the loop logs them under ``model/``:
+
+        * ``heldout_nll`` (the members' mean NLL), ``heldout_nll_mixture`` (the mixture's) and
+          ``heldout_nll_stderr``, the standard error of the first over the batch's episodes. A
+          collector's batch is ``(episodes, steps)``: the error is the clustered one of
+          :func:`~sbrl.stats.clustered_mean_stderr`, each episode a cluster (a flat batch: each
+          transition its own); a rise of the logged NLL between two batches within about two of
+          these errors is what a fixed model and policy would show from one batch to the next.
+        * With ``true_system`` (a simulator's :class:`~sbrl.envs.ControlSystem`; diagnostics only),
+          the NLL split where the system's noise enters (:attr:`~sbrl.envs.ControlSystem.noisy_dims`):
+          ``heldout_nll_gap``, the model's NLL on the noisy coordinates less the true density's
+          (:meth:`~sbrl.envs.ControlSystem.transition_nll`) on the same transitions, with its
+          clustered standard error ``heldout_nll_gap_stderr``: an estimate of the expected KL
+          divergence of the model's one-step density from the truth there, 0 for a perfect model
+          and above 0 otherwise; and ``heldout_nll_noise_free``, the rest of ``heldout_nll``: on
+          coordinates without noise (rocket's and the quadrotor's attitude and rates, cartpole's
+          velocities) the true density is a point, so there the NLL has no floor and keeps
+          falling as the predicted std shrinks with the fit's error (logged ``NaN`` without noise-free coordinates).
+
+        All are NaN before the first fit or without a batch.
         """
-        nan = (float("nan"),) * 3
+        out = {"heldout_nll": math.nan, "heldout_nll_mixture": math.nan, "heldout_nll_stderr": math.nan}
+        if self.true_system is not None:
+            out.update(heldout_nll_gap=math.nan, heldout_nll_gap_stderr=math.nan, heldout_nll_noise_free=math.nan)
         if batch is None or not bool(self.model_loss.sde.normalization_fitted):
-            return nan
+            return out
         flat, region = batch.reshape(-1), self.model_region()
         episode = torch.arange(flat.shape[0], device=flat.device) // (batch.shape[-1] if batch.ndim > 1 else 1)
         if region is not None:
             inside = inside_mask(flat, self.model_loss, Box(*region))
             flat, episode = flat[inside], episode[inside]
             if not flat.shape[0]:
-                return nan
+                return out
+        flat, episode = flat.to(self.model_env.device), episode.to(self.model_env.device)
         # the step as the model env takes it: its mean projected by the env's ``project`` (the unit quaternion), whether
         # or not the likelihood is trained on the projected mean (algo.networks.model_project_likelihood)
-        members = self.model_loss.member_nll(flat.to(self.model_env.device), project=self.model_env.project)
-        stderr = clustered_mean_stderr(members.mean(0), episode.to(members.device))
-        return float(members.mean()), float(mixture_nll(members).mean()), stderr
+        per_coordinate = self.model_loss.member_nll(flat, project=self.model_env.project, coordinates=True)
+        members = per_coordinate.sum(-1)
+        out.update(heldout_nll=float(members.mean()), heldout_nll_mixture=float(mixture_nll(members).mean()),
+                   heldout_nll_stderr=clustered_mean_stderr(members.mean(0), episode))
+        if self.true_system is not None:
+            noisy = list(self.true_system.noisy_dims)
+            get = self.model_loss.get_input
+            on = self.true_system.noise_std.device
+            true = self.true_system.transition_nll(*(get(flat, k).to(on) for k in ("observation", "action", "next_observation")))
+            true = true.sum(-1).to(per_coordinate.device)
+            gap = per_coordinate[..., noisy].sum(-1).mean(0) - true
+            rest = [d for d in range(per_coordinate.shape[-1]) if d not in noisy]
+            out.update(heldout_nll_gap=float(gap.mean()), heldout_nll_gap_stderr=clustered_mean_stderr(gap, episode),
+                       heldout_nll_noise_free=float(per_coordinate[..., rest].sum(-1).mean()) if rest else math.nan)
+        return out
 
     def _fit_model(self, newest: int = 0):
         s = self.sizes
@@ -432,12 +475,13 @@ class SoftBarrierStepper(OptimizationStepper):
         s = self.sizes
         metrics = {}
         if self.model_loss is not None:  # a known model (KnownModelEnv) has no model phase
-            heldout, mixture, heldout_stderr = self.heldout_scores(sub_batch)
+            scores = self.heldout_scores(sub_batch)
+            if self.model_env.members == 1:  # one network: the mixture is the NLL itself
+                del scores["heldout_nll_mixture"]
             fit = self.clock.timed("model", self._fit_model, 0 if sub_batch is None else sub_batch.numel())
-            metrics = {"model/nll": fit.nll[-1], "model/heldout_nll": heldout, "model/heldout_nll_stderr": heldout_stderr, "model/mse": fit.mse,
+            metrics = {"model/nll": fit.nll[-1], **{f"model/{k}": v for k, v in scores.items()}, "model/mse": fit.mse,
                        "model/pred_std": fit.pred_std, "model/steps": len(fit.nll)}
             if self.model_env.members > 1:
-                metrics["model/heldout_nll_mixture"] = mixture
                 metrics["model/disagreement"] = self.disagreement()
 
         policy = self.policy_loss.policy

@@ -102,7 +102,7 @@ class SoftBarrierRun(TrainingRun):
     barrier_loss_kwargs: dict = None
     grid_barrier: GridBarrier | None = None  # the final measurement's, where algo.bound.grid_barrier_spacing asks for it
 
-    curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/heldout_nll_mixture", "model/disagreement", "model/delta_*")
+    curves = TrainingRun.curves + ("barrier/eta_hat", "barrier/lie_max", "policy/imagined_return", "model/nll", "model/heldout_nll", "model/heldout_nll_mixture", "model/heldout_nll_gap", "model/disagreement", "model/delta_*")
 
     def final_measurement(self, cfg: DictConfig, evaluation: SafetyEvaluation) -> dict:
         """The practical bound of the selected policy (``algo.bound``), after a longer model fit on the run's real data."""
@@ -309,7 +309,7 @@ class SoftBarrierAlgorithm:
             collection = GuidedCollectionPolicy(collection)
         stepper = SoftBarrierStepper(model_loss, barrier_loss, policy_loss, replay.buffer, sizes, seed=cfg.seed, clock=clock, value_loss=value_loss,
                                      guide=guide, collection=collection if isinstance(collection, GuidedCollectionPolicy) else None,
-                                     iterations=stepper_iterations(cfg))
+                                     iterations=stepper_iterations(cfg), true_system=real.system)
         collector = make_collector(
             cfg, real, collection,
             frames_per_batch, max(total_frames - done_frames, frames_per_batch), done_frames // frames_per_batch,
