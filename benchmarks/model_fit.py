@@ -51,7 +51,7 @@ def main(argv=None):
         s, a, s2 = test["observation"], system.clip_action(test["action"]), test["next", "observation"]
         noisy = list(system.noisy_dims)
         with torch.no_grad():
-            gap = gaussian_nll(s2, *sde.transition(s, a, system.dt))[:, noisy].mean(0) - system.transition_nll(s, a, s2).mean(0)
+            gap = system.nll_gap(gaussian_nll(s2, *sde.transition(s, a, system.dt)), s, a, s2).mean(0)
             g = sde.diffusion(s).mean(0)
         # noise-free coordinates that move at all (a coordinate that never moves sits at the floor)
         quiet = [i for i in range(system.state_dim) if i not in noisy and g[i] > 2 * sde.diffusion_floor]

@@ -99,7 +99,6 @@ def main(argv=None):
             data.append(collect_transitions(env, BUDGET[name], exploration_policy(controller, env.action_spec, 0.1)))
         train, test = data
         dims = sorted(system.safety_spec.unsafe_set.dims)
-        noisy = list(system.noisy_dims)
         inside = system.safety_spec.state_space.contains(test["observation"]) & system.safety_spec.state_space.contains(test["next", "observation"])
         s, a, s2 = test["observation"][inside], system.clip_action(test["action"][inside]), test["next", "observation"][inside]
         for pipeline in args.pipelines:
@@ -107,7 +106,7 @@ def main(argv=None):
                 sde, seconds = fit(name, train, pipeline, args.steps, members, bool(kinematics), hidden)
                 model = SDEModelEnv.from_env(make(name), sde, batch_size=None, seed=0)
                 with torch.no_grad():
-                    gap = gaussian_nll(s2, *model.transition(s, a))[:, noisy].mean(0) - system.transition_nll(s, a, s2).mean(0)
+                    gap = system.nll_gap(gaussian_nll(s2, *model.transition(s, a)), s, a, s2).mean(0)
                 delta = model_mismatch(make(name), model, controller, episodes=100, seed=2)[dims]
                 print(f"| {name} | {pipeline} | {members} | {kinematics} | {hidden} | {train.shape[0]:,} | {[round(x, 3) for x in gap.tolist()]} | "
                       f"{[round(x, 3) for x in delta.tolist()]} | {float(delta.norm()):.3f} | {seconds:.0f} |", flush=True)

@@ -129,6 +129,31 @@ class ControlSystem(nn.Module):
         std = self.step_noise_std[dims]
         return gaussian_nll(next_state[..., dims], mean, std)
 
+    def nll_gap(self, model_nll: torch.Tensor, state: torch.Tensor, action: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
+        """A model's NLL of the transitions less the true density's (:meth:`transition_nll`), per noisy coordinate.
+
+        ``model_nll`` is the model's NLL per state coordinate, ``(*batch, state_dim)`` (a diagonal
+        Gaussian's terms, e.g. :meth:`~sbrl.objectives.SDEModelLoss.member_nll` with
+        ``coordinates=True``); the result is ``(*batch, len(noisy_dims))``, its columns
+        :attr:`noisy_dims`. Over transitions drawn from the system its mean estimates the expected
+        KL divergence of the model's one-step density from the truth there: 0 for a perfect model,
+        above 0 otherwise.
+
+        Example:
+            >>> from sbrl.envs import make_system
+            >>> system = make_system("sde2d")
+            >>> s, a = torch.zeros(3, 2), torch.zeros(3, 1)
+            >>> s2 = system.step(s, a)
+            >>> exact = torch.zeros(3, 2)
+            >>> exact[:, 1] = system.transition_nll(s, a, s2)[:, 0]   # the true density on s2, the noisy coordinate
+            >>> system.nll_gap(exact, s, a, s2)
+            tensor([[0.],
+                    [0.],
+                    [0.]])
+        """
+        check_last_dim("model_nll", model_nll, self.state_dim)
+        return model_nll[..., list(self.noisy_dims)] - self.transition_nll(state, action, next_state)
+
     def clip_action(self, action: torch.Tensor) -> torch.Tensor:
         """Clip an action to ``[action_low, action_high]``."""
         return torch.maximum(torch.minimum(action, self.action_high), self.action_low)

@@ -418,13 +418,10 @@ class SoftBarrierStepper(OptimizationStepper):
         out.update(heldout_nll=float(members.mean()), heldout_nll_mixture=float(mixture_nll(members).mean()),
                    heldout_nll_stderr=clustered_mean_stderr(members.mean(0), episode))
         if self.true_system is not None:
-            noisy = list(self.true_system.noisy_dims)
-            get = self.model_loss.get_input
-            on = self.true_system.noise_std.device
-            true = self.true_system.transition_nll(*(get(flat, k).to(on) for k in ("observation", "action", "next_observation")))
-            true = true.sum(-1).to(per_coordinate.device)
-            gap = per_coordinate[..., noisy].sum(-1).mean(0) - true
-            rest = [d for d in range(per_coordinate.shape[-1]) if d not in noisy]
+            get, on = self.model_loss.get_input, self.true_system.noise_std.device
+            gap = self.true_system.nll_gap(per_coordinate.mean(0).to(on), *(get(flat, k).to(on) for k in ("observation", "action", "next_observation")))
+            gap = gap.sum(-1).to(per_coordinate.device)
+            rest = [d for d in range(per_coordinate.shape[-1]) if d not in self.true_system.noisy_dims]
             out.update(heldout_nll_gap=float(gap.mean()), heldout_nll_gap_stderr=clustered_mean_stderr(gap, episode),
                        heldout_nll_noise_free=float(per_coordinate[..., rest].sum(-1).mean()) if rest else math.nan)
         return out
