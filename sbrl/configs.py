@@ -176,6 +176,10 @@ class SoftBarrierNetworks:
     # true: the model's networks read sin and cos of the system's angles (ControlSystem.angle_coordinates,
     # cartpole's theta) in place of the raw angle, so the model is periodic in them (NeuralSDE's angles)
     model_angle_features: bool = False
+    # true: the model's drift is written in the system's body frame (ControlSystem.model_frame, the rocket's and the
+    # quadrotor's: the velocity block turned by R(q), the networks also read v and gravity in body coordinates;
+    # NeuralSDE's frame), so what the network learns of a body-frame force holds at attitudes it has not seen
+    model_body_frame: bool = False
     barrier_hidden: int = 64
     barrier_depth: int = 3
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier

@@ -6,8 +6,7 @@ import torch
 from torch import nn
 
 from sbrl._validation import check_last_dim
-from sbrl.control.rigid_body import quat_conjugate
-from sbrl.envs.rigid_body import RigidBodySystem, quat_rotate
+from sbrl.envs.rigid_body import RigidBodySystem, quat_conjugate, quat_rotate
 
 
 class BodyFrameFeatures(nn.Module):

@@ -6,12 +6,7 @@ import torch
 from torch import nn
 
 from sbrl._validation import check_last_dim, check_positive_float
-from sbrl.envs.rigid_body import quat_rotate
-
-
-def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
-    """The inverse rotation of unit quaternions ``(..., 4)``: ``R(q*) = R(q)^T``."""
-    return torch.cat((q[..., :1], -q[..., 1:]), -1)
+from sbrl.envs.rigid_body import quat_conjugate, quat_rotate
 
 
 class RocketPD(nn.Module):

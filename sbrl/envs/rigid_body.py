@@ -78,6 +78,69 @@ def rigid_body_derivative(
     return torch.cat((v, v_dot, q_dot, w_dot), dim=-1)
 
 
+def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
+    """The inverse rotation of unit quaternions ``(..., 4)``: ``R(q*) = R(q)^T``."""
+    return torch.cat((q[..., :1], -q[..., 1:]), -1)
+
+
+class RigidBodyFrame:
+    """The body frame of the 13-state layout ``(r, v, q, w)`` for a learned model's drift.
+
+    A rigid body's own forces (thrust, rotor forces) act in its body frame, so the inertial
+    acceleration is ``R(q)`` times a function that does not turn with the body: for the rocket
+    ``v_dot = R(q) F(a) / m + g``. A network of the raw state has to learn that product of the
+    quaternion and the action, and at an attitude it has not seen it is wrong. In this frame the
+    network outputs the velocity block of the drift in body coordinates (:meth:`to_world` turns it
+    by ``R(q)``; the body rates ``w`` are body coordinates already) and reads, beside the state,
+    the velocity and gravity's direction in body coordinates (:meth:`features`): what the rocket
+    needs is then constant in the attitude. Only the layout and the direction of gravity are used,
+    as in :class:`~sbrl.control.BodyFrameFeatures`; no mass, inertia or force law.
+
+    Args:
+        down: gravity's direction in the inertial frame, 3 entries (normalised here).
+        velocity_scale (float): the velocity feature is ``R(q)^T v / velocity_scale`` (S's half-width of v).
+
+    Example:
+        >>> frame = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0)
+        >>> s = torch.zeros(2, 13); s[:, 6] = 1.0; s[1, 6:10] = torch.tensor([0.0, 1.0, 0.0, 0.0])  # upside down
+        >>> frame.features(s)[:, 3:].tolist()  # gravity in body coordinates
+        [[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]
+        >>> x = torch.randn(2, 13)
+        >>> torch.allclose(frame.to_world(s, frame.to_body(s, x)), x)
+        True
+    """
+
+    out_features = 6
+
+    def __init__(self, down, velocity_scale: float):
+        down = torch.as_tensor(down, dtype=torch.float32).reshape(-1)
+        if down.shape != (3,) or not bool(torch.isfinite(down).all()) or float(down.norm()) == 0.0:
+            raise ValueError(f"down={down.tolist()!r} must be a finite, nonzero 3-vector (gravity's direction).")
+        if not velocity_scale > 0:
+            raise ValueError(f"velocity_scale={velocity_scale!r} must be > 0 (S's half-width of the velocity).")
+        self.down = down / down.norm()
+        self.velocity_scale = float(velocity_scale)
+
+    def _rotated(self, q: torch.Tensor, x: torch.Tensor, inverse: bool) -> torch.Tensor:
+        q = q.expand(*x.shape[:-1], 4)
+        v = quat_rotate(quat_conjugate(q) if inverse else q, x[..., 3:6])
+        return torch.cat((x[..., :3], v, x[..., 6:]), -1)
+
+    def features(self, state: torch.Tensor) -> torch.Tensor:
+        """``(R(q)^T v / velocity_scale, R(q)^T down)``, ``(*batch, 6)``."""
+        inverse = quat_conjugate(state[..., 6:10])
+        velocity = quat_rotate(inverse, state[..., 3:6]) / self.velocity_scale
+        return torch.cat((velocity, quat_rotate(inverse, self.down.to(state).expand_as(velocity))), -1)
+
+    def to_body(self, state: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``x`` with its velocity block ``x[..., 3:6]`` in body coordinates (``R(q)^T``); ``x`` may carry leading dimensions before the state's."""
+        return self._rotated(state[..., 6:10], x, inverse=True)
+
+    def to_world(self, state: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`to_body`: the velocity block turned by ``R(q)``."""
+        return self._rotated(state[..., 6:10], x, inverse=False)
+
+
 def normalize_quaternion(state: torch.Tensor) -> torch.Tensor:
     """Return ``state`` with its quaternion (indices 6:10) scaled to unit norm."""
     q = state[..., 6:10]
@@ -168,6 +231,10 @@ class RigidBodySystem(ControlSystem):
 
     def project(self, state):
         return normalize_quaternion(state)
+
+    def model_frame(self) -> RigidBodyFrame:
+        """The body frame (:class:`RigidBodyFrame`), the velocity feature scaled by S's half-width of v (10)."""
+        return RigidBodyFrame(self.gravity, velocity_scale=10.0)
 
     def kinematics(self, state):
         """``(v, 0, 1/2 q (x) (0, w), 0)``: the position moves with the velocity, the attitude with the rates.

@@ -105,6 +105,17 @@ class ControlSystem(nn.Module):
         """
         return None
 
+    def model_frame(self):
+        """The frame a learned model's drift is best written in, or ``None`` (the state's own coordinates).
+
+        An object with ``out_features`` (int), ``features(state)`` (extra network inputs,
+        ``(*batch, out_features)``), ``to_body(state, x)`` and ``to_world(state, x)`` (a drift-shaped
+        ``(*batch, state_dim)`` vector into that frame and back): :class:`~sbrl.modules.NeuralSDE`'s
+        ``frame``. Like :meth:`kinematics` it may use the state's layout and definition only, no
+        mass, force or coefficient. ``None`` here.
+        """
+        return None
+
     @property
     def step_noise_std(self) -> torch.Tensor:
         """Std of the noise one control step adds to each coordinate: ``sigma * sqrt(dt)``."""

@@ -107,7 +107,7 @@ class NeuralSDEEnsemble(NeuralSDE):
             raw = f0 + (gain.unflatten(-1, (self.state_dim, self.action_dim)) @ a.unsqueeze(-1)).squeeze(-1)
         else:
             raw = self.drift_net(x)
-        return self._prior(state) + self.velocity_norm.denormalize(raw + self.drift_skip(x)).reshape(self.members, *batch, self.state_dim)
+        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw + self.drift_skip(x)).reshape(self.members, *batch, self.state_dim))
 
     def member_diffusion(self, state: torch.Tensor) -> torch.Tensor:
         """Every member's ``g(s)``, ``(E, *batch, state_dim)``."""

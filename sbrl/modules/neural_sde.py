@@ -132,6 +132,13 @@ class NeuralSDE(nn.Module):
             periodic in them as the physics is: what it learns at ``theta`` holds at ``theta - 2 pi``,
             where a pole that swings round arrives, and neither clamp bounds them. The drift prior
             still reads the raw state. Default ``()`` (none).
+        frame (optional): the frame the networks' drift is written in (a system's
+            :meth:`~sbrl.envs.ControlSystem.model_frame`; the rocket's and the quadrotor's body frame,
+            :class:`~sbrl.envs.rigid_body.RigidBodyFrame`): the networks also read
+            ``frame.features(s)`` (after the clamp box, bounded by ``input_clip``), their output is a
+            drift in that frame, turned back by ``frame.to_world(s, .)``, and the output scale is
+            fitted on the data's velocities in that frame. Like the prior it is not a submodule, and
+            a loaded model needs the same frame. ``None``: the state's coordinates. Default ``None``.
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
@@ -165,8 +172,15 @@ class NeuralSDE(nn.Module):
         input_clip: float | None = 6.0,
         drift_prior=None,
         angles: Sequence[int] = (),
+        frame=None,
     ):
         super().__init__()
+        if frame is not None and not all(hasattr(frame, k) for k in ("out_features", "features", "to_body", "to_world")):
+            raise TypeError(
+                f"frame must have out_features, features, to_body and to_world (a system's model_frame(), "
+                f"sbrl.envs.rigid_body.RigidBodyFrame) or be None, got {type(frame).__name__}."
+            )
+        self.frame = frame
         if drift_prior is not None and not callable(drift_prior):
             raise TypeError(f"drift_prior must be a callable state -> drift (a system's kinematics) or None, got {type(drift_prior).__name__}.")
         self.drift_prior = drift_prior
@@ -184,7 +198,8 @@ class NeuralSDE(nn.Module):
         mask[list(self.angles)] = True
         # not persistent: the constructor sets it, so checkpoints keep their keys
         self.register_buffer("_angle_mask", mask, persistent=False)
-        self.state_features = state_dim + len(self.angles)  # what the networks read of the state
+        # what the networks read of the state
+        self.state_features = state_dim + len(self.angles) + (0 if frame is None else int(frame.out_features))
         self.state_norm = Normalizer(state_dim)
         self.action_norm = Normalizer(action_dim)
         self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
@@ -254,8 +269,9 @@ class NeuralSDE(nn.Module):
             self.clamp_low.copy_(low)
             self.clamp_high.copy_(high)
         # what the drift prior leaves of the increments: the networks' share
-        increments = (next_states - states - self._prior(states) * dt).reshape(-1, self.state_dim)
-        self.velocity_norm.fit(increments / dt)
+        increments = next_states - states - self._prior(states) * dt
+        self.velocity_norm.fit(self._to_frame(states, increments).reshape(-1, self.state_dim) / dt)
+        increments = increments.reshape(-1, self.state_dim)
         self.diffusion_scale.copy_((increments.std(0) / math.sqrt(dt)).clamp_min(self.diffusion_floor))
         self.normalization_fitted.fill_(True)
 
@@ -323,9 +339,22 @@ class NeuralSDE(nn.Module):
         s = self.state_norm(self._clamped(state))
         if self.input_clip is not None:
             s = s.clamp(-self.input_clip, self.input_clip)
-        if not self.angles:
+        if self.angles:
+            s = torch.cat((torch.where(self._angle_mask, torch.sin(state), s), torch.cos(state[..., list(self.angles)])), dim=-1)
+        if self.frame is None:
             return s
-        return torch.cat((torch.where(self._angle_mask, torch.sin(state), s), torch.cos(state[..., list(self.angles)])), dim=-1)
+        extra = self.frame.features(self._clamped(state))
+        if self.input_clip is not None:
+            extra = extra.clamp(-self.input_clip, self.input_clip)
+        return torch.cat((s, extra), dim=-1)
+
+    def _to_frame(self, state: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """A drift-shaped ``x`` in the networks' frame (itself without a ``frame``)."""
+        return x if self.frame is None else self.frame.to_body(state, x)
+
+    def _from_frame(self, state: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The networks' drift ``x`` in the state's coordinates (itself without a ``frame``)."""
+        return x if self.frame is None else self.frame.to_world(state, x)
 
     def _prior(self, state: torch.Tensor) -> torch.Tensor | float:
         """The drift prior at the raw ``state`` (0 without one)."""
@@ -342,7 +371,7 @@ class NeuralSDE(nn.Module):
             raw = f0 + (gain @ a.unsqueeze(-1)).squeeze(-1)
         else:
             raw = self.drift_net(x)
-        return self._prior(state) + self.velocity_norm.denormalize(raw + self.drift_skip(x))
+        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw + self.drift_skip(x)))
 
     def diffusion(self, state: torch.Tensor) -> torch.Tensor:
         """``g(s) > 0`` (zeros in deterministic mode), shape ``(*batch, state_dim)``."""

@@ -205,7 +205,7 @@ class SoftBarrierAlgorithm:
                 "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
             )
         for key, value in algo.networks.items():
-            if key not in ("barrier_pin_unsafe", "model_angle_features", "model_input_clip", "model_kinematics", "model_project_likelihood",
+            if key not in ("barrier_pin_unsafe", "model_angle_features", "model_body_frame", "model_input_clip", "model_kinematics", "model_project_likelihood",
                            "policy_features", "policy_init"):
                 positive_int(f"algo.networks.{key}", value)
         if not algo.networks.model_input_clip > 0:
@@ -274,6 +274,14 @@ class SoftBarrierAlgorithm:
                         "(ControlSystem.angle_coordinates is empty); set it to false, or name the angles on the system."
                     )
                 sizes_of["angles"] = system.angle_coordinates
+            if net.model_body_frame:
+                frame = system.model_frame()
+                if frame is None:
+                    raise ValueError(
+                        f"algo.networks.model_body_frame=true, but the system {system.name!r} has no body frame "
+                        "(ControlSystem.model_frame returns None; the rocket and the quadrotor have one); set it to false."
+                    )
+                sizes_of["frame"] = frame
             if net.model_members == 1:
                 sde = NeuralSDE(system.state_dim, system.action_dim, **sizes_of).to(device)
             else:

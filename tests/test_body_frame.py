@@ -1,0 +1,148 @@
+"""The neural SDE's body frame (NeuralSDE's frame, RigidBodyFrame, algo.networks.model_body_frame)."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sbrl.envs import make_system
+from sbrl.envs.rigid_body import RigidBodyFrame, quat_rotate
+from sbrl.modules import NeuralSDE, NeuralSDEEnsemble
+from sbrl.objectives import SDEModelLoss
+
+
+def tilted_states(n, generator, tilt_low, tilt_high):
+    """Rocket states in S with the attitude tilted by an angle in ``[tilt_low, tilt_high]`` about a random axis."""
+    s = torch.zeros(n, 13)
+    s[:, :3] = 4 * torch.rand(n, 3, generator=generator) - 2
+    s[:, 3:6] = 4 * torch.rand(n, 3, generator=generator) - 2
+    axis = torch.randn(n, 3, generator=generator)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    angle = tilt_low + (tilt_high - tilt_low) * torch.rand(n, 1, generator=generator)
+    s[:, 6:7], s[:, 7:10] = torch.cos(angle / 2), torch.sin(angle / 2) * axis
+    s[:, 10:] = 2 * torch.rand(n, 3, generator=generator) - 1
+    return s
+
+
+def transitions(system, n, generator, tilt_low, tilt_high):
+    """``n`` transitions of a 13-state ``system`` from tilted states under uniform actions, with its noise."""
+    s = tilted_states(n, generator, tilt_low, tilt_high)
+    a = system.action_low + (system.action_high - system.action_low) * torch.rand(n, system.action_dim, generator=generator)
+    torch.manual_seed(int(torch.randint(0, 2**31, (1,), generator=generator)))
+    return TensorDict({"observation": s, "action": a, ("next", "observation"): system.step(s, a)}, [n])
+
+
+def test_the_frame_turns_the_velocity_block_and_reads_velocity_and_gravity_in_body_coordinates():
+    frame = make_system("rocket").model_frame()
+    s = tilted_states(64, torch.Generator().manual_seed(0), 0.0, math.pi)
+    x = torch.randn(64, 13)
+    body = frame.to_body(s, x)
+    # only the velocity block turns, by R(q)^T, and to_world undoes it
+    assert torch.equal(body[:, :3], x[:, :3]) and torch.equal(body[:, 6:], x[:, 6:])
+    assert torch.allclose(quat_rotate(s[:, 6:10], body[:, 3:6]), x[:, 3:6], atol=1e-5)
+    assert torch.allclose(frame.to_world(s, body), x, atol=1e-5)
+    # leading member dimensions broadcast against the state's
+    stacked = frame.to_world(s, torch.stack((body, body)))
+    assert stacked.shape == (2, 64, 13) and torch.allclose(stacked[1], x, atol=1e-5)
+    features = frame.features(s)
+    assert features.shape == (64, 6)
+    assert torch.allclose(quat_rotate(s[:, 6:10], features[:, :3]) * 10.0, s[:, 3:6], atol=1e-5)
+    assert torch.allclose(quat_rotate(s[:, 6:10], features[:, 3:]), torch.tensor([-1.0, 0.0, 0.0]).expand(64, 3), atol=1e-5)
+    # a turn about gravity's axis leaves gravity's body coordinates as they were
+    yaw = torch.tensor([math.cos(0.4), math.sin(0.4), 0.0, 0.0])   # 0.8 rad about the rocket's height axis (x)
+    turned = s.clone()
+    from sbrl.envs.rigid_body import quat_multiply
+
+    turned[:, 6:10] = quat_multiply(yaw.expand(64, 4), s[:, 6:10])
+    assert torch.allclose(frame.features(turned)[:, 3:], features[:, 3:], atol=1e-5)
+
+
+def test_a_frame_with_bad_arguments_is_refused():
+    with pytest.raises(ValueError, match="down=.*nonzero 3-vector"):
+        RigidBodyFrame(down=[0.0, 0.0], velocity_scale=10.0)
+    with pytest.raises(ValueError, match="down=.*nonzero 3-vector"):
+        RigidBodyFrame(down=[0.0, 0.0, 0.0], velocity_scale=10.0)
+    with pytest.raises(ValueError, match="velocity_scale=0.0 must be > 0"):
+        RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=0.0)
+    with pytest.raises(TypeError, match="frame must have out_features, features, to_body and to_world"):
+        NeuralSDE(13, 3, frame=object())
+    assert make_system("sde2d").model_frame() is None and make_system("cartpole").model_frame() is None
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_the_networks_drift_is_in_the_frame_and_the_ensemble_and_the_refit_keep_it(members):
+    system = make_system("quadrotor")
+    frame = system.model_frame()
+    data = transitions(system, 512, torch.Generator().manual_seed(1), 0.0, 1.0)
+    s, a, s2 = data["observation"], data["action"], data["next", "observation"]
+    kwargs = dict(hidden=16, depth=1, drift_prior=system.kinematics, frame=frame, input_clip=None)  # no clamp: the refit keeps the function
+    sde = NeuralSDE(13, 4, **kwargs) if members == 1 else NeuralSDEEnsemble(13, 4, members=members, **kwargs)
+    sde.fit_normalization(s, a, s2, dt=0.1)
+    # the output scale is fitted on the velocities in the frame: its mean is their body-frame mean
+    body = frame.to_body(s, (s2 - s - system.kinematics(s) * 0.1) / 0.1)
+    assert torch.allclose(sde.velocity_norm.mean, body.mean(0), atol=1e-4)
+    assert sde.state_features == 13 + 6
+    with torch.no_grad():
+        drift = sde.drift(s, a)
+        if members > 1:
+            index = torch.arange(512) % members
+            with sde.assigned(index):
+                assigned = sde.drift(s, a)
+            assert torch.equal(assigned, sde.member_drift(s, a)[index, torch.arange(512)])
+        sde.refit_state_normalization(3 * s + 1)
+        assert torch.allclose(sde.drift(s, a), drift, atol=1e-4)
+
+
+def test_the_body_frame_fits_the_rocket_several_times_closer_to_the_true_density():
+    """Known answer: the same networks and steps on the rocket's transitions, with and without the body frame.
+
+    The gap to the true density (the expected KL divergence on r and v) on fresh transitions of
+    the training attitudes (tilts up to 0.5 rad) and of larger tilts (0.5-0.7 rad). Measured (one
+    member, 300 steps): 4.76 and 12.6 nats without the frame, 0.97 and 3.96 with it; on three
+    other seeds 7.4-7.8 and 11.6-12.5 without, 1.0-1.2 and 5.8-6.4 with.
+    """
+    system = make_system("rocket")
+    generator = torch.Generator().manual_seed(0)
+    train = transitions(system, 4096, generator, 0.0, 0.5)
+    tests = [transitions(system, 1024, generator, 0.0, 0.5), transitions(system, 1024, generator, 0.5, 0.7)]
+    gaps = {}
+    for name, frame in (("plain", None), ("body", system.model_frame())):
+        torch.manual_seed(0)
+        sde = NeuralSDE(13, 3, hidden=64, depth=2, drift_prior=system.kinematics, frame=frame)
+        sde.fit_normalization(train["observation"], train["action"], train["next", "observation"], system.dt,
+                              state_box=system.safety_spec.state_box(), action_box=(system.action_low, system.action_high))
+        loss = SDEModelLoss(sde, dt=system.dt)
+        optimizer = torch.optim.Adam(sde.parameters(), 1e-3)
+        for _ in range(300):
+            batch = train[torch.randint(0, 4096, (256,))]
+            optimizer.zero_grad()
+            loss(batch)["loss_model_nll"].backward()
+            optimizer.step()
+        with torch.no_grad():
+            gaps[name] = [
+                float(system.nll_gap(loss.member_nll(d, coordinates=True).mean(0), d["observation"], d["action"], d["next", "observation"]).sum(-1).mean())
+                for d in tests
+            ]
+    assert gaps["body"][0] < 0.4 * gaps["plain"][0], gaps
+    assert gaps["body"][1] < 0.75 * gaps["plain"][1], gaps
+
+
+def train_config(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    from sbrl.train import CONFIG_DIR
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        return compose("train", overrides=["plots=false", "progress=false", *overrides])
+
+
+def test_model_body_frame_reaches_the_model_and_a_system_without_one_is_rejected(tmp_path):
+    from sbrl.train import build_run
+
+    run, _ = build_run(train_config("env=rocket", "algo.networks.model_body_frame=true"), tmp_path / "a")
+    assert isinstance(run.model_loss.sde.frame, RigidBodyFrame)
+    plain, _ = build_run(train_config("env=rocket"), tmp_path / "b")
+    assert plain.model_loss.sde.frame is None
+    with pytest.raises(ValueError, match="model_body_frame=true, but the system 'cartpole' has no body frame"):
+        build_run(train_config("env=cartpole", "algo.networks.model_body_frame=true"), tmp_path / "c")
