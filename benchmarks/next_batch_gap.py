@@ -1,22 +1,32 @@
-"""How well a model fitted on a run's first real batches predicts the next one, with and without the body frame.
+"""A run's model phase replayed on its own real batches: the next batch's gap, per frame and per fit seed.
 
     python benchmarks/next_batch_gap.py outputs/2026-12-24/10-00-00                  # a sbrl-train run directory
     python benchmarks/next_batch_gap.py RUN --batches 3 4 8 12 20 --steps 1500 --frames both
+    python benchmarks/next_batch_gap.py RUN --fit warm --batches 10 --seeds 0 1 --frames body
 
 The loop's ``model/heldout_nll_gap`` scores each new real batch under the model fitted on the
 batches before it; where the policy has just moved, that is how far the model generalises. This
 replays a finished run's real data (its checkpoint's replay buffer, in collection order; the
-config is the run's command line, ``.hydra/overrides.yaml``, composed with today's defaults) and,
-for each ``k`` of ``--batches``, fits a fresh model (the run's networks, data rule, normalisation
-and early stopping; seeded; at most ``--steps`` Adam steps at ``algo.loop.model_lr``) on batches
-``0..k-1`` and scores batch ``k`` exactly as the loop does (``SoftBarrierStepper.heldout_scores``).
-``--frames`` picks the model's frame: ``state`` (``algo.networks.model_body_frame=false``),
-``body`` (true) or ``both``, side by side on the same data and seeds. Nothing of the run is written.
+config is the run's command line, ``.hydra/overrides.yaml``, composed with today's defaults) through
+fresh models (the run's networks, data rule, normalisation and early stopping) and scores each batch
+exactly as the loop does (``SoftBarrierStepper.heldout_scores``). Two ways to fit (``--fit``):
 
-It prints, per batch and frame, the gap to the true density on the noisy coordinates (nats, with
-its standard error clustered by episode), the NLL, the fit's steps and time, and the run's own
-logged gap at that batch (its model was warm-started over the run, so it is a reference, not the
-same measurement), with torch.get_num_threads(). No real env step is taken: the batches are the run's.
+* ``scratch``: for each ``k`` of ``--batches``, a fresh model fitted on batches ``0..k-1`` (at most
+  ``--steps`` Adam steps at ``algo.loop.model_lr``), then batch ``k`` scored: how well the data so far
+  can predict the next batch, without the run's history of fits.
+* ``warm``: the loop's model phase itself, batch by batch (its first fit on the first iteration's
+  batches, ``algo.init_random_batches`` of them, then score and ``algo.loop``'s warm-started fit for
+  every later batch up to the largest of ``--batches``), once per fit seed of ``--seeds``: with the
+  data fixed, the spread between seeds is where one fit happens to end, so a rise of the run's series
+  that a replay does not show is the fit's noise, not the policy's move.
+
+``--frames`` picks the model's frame: ``state`` (``algo.networks.model_body_frame=false``), ``body``
+(true) or ``both``, side by side on the same data and seeds. Nothing of the run is written.
+
+It prints, per batch, frame and seed, the gap to the true density on the noisy coordinates (nats,
+with its standard error clustered by episode), the NLL, the fit's steps and the run's own logged gap
+at that batch, then the rises of each warm series, with torch.get_num_threads(). No real env step is
+taken: the batches are the run's.
 """
 
 from __future__ import annotations
@@ -43,19 +53,22 @@ def compose_run(overrides: list[str]):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description="the next real batch's gap under a model fitted on a run's earlier batches")
+    parser = argparse.ArgumentParser(description="a run's model phase replayed on its real batches")
     parser.add_argument("run_dir", type=Path, help="a sbrl-train run directory (soft barrier, learned model, rocket or quadrotor) holding its checkpoint")
-    parser.add_argument("--batches", type=int, nargs="+", default=[3, 4, 5, 7, 8, 10, 14, 20], help="the batches k to score (fitted on 0..k-1)")
-    parser.add_argument("--steps", type=int, default=1500, help="at most this many model steps per fit (early stopping may end it sooner; default 1500)")
+    parser.add_argument("--batches", type=int, nargs="+", default=[3, 4, 5, 7, 8, 10, 14, 20],
+                        help="scratch: the batches k to score (fitted on 0..k-1); warm: scored up to the largest")
+    parser.add_argument("--fit", choices=("scratch", "warm"), default="scratch", help="a fresh fit per batch, or the loop's warm-started fits (default scratch)")
+    parser.add_argument("--steps", type=int, default=1500, help="scratch: at most this many model steps per fit (default 1500); warm: algo.loop.model_steps")
     parser.add_argument("--frames", choices=sorted(FRAMES), default="both", help="the model's frame (default both)")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the fits (default 0)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="fit seeds (default 0)")
+    parser.add_argument("--override", nargs="*", default=[], help="extra config overrides for the replayed model phase (e.g. algo.loop.model_steps=1000)")
     args = parser.parse_args()
     overrides_file = args.run_dir / ".hydra" / "overrides.yaml"
     if not overrides_file.is_file():
         parser.error(f"{args.run_dir} holds no .hydra/overrides.yaml: pass the directory sbrl-train wrote (hydra.run.dir).")
     if args.steps < 1:
         parser.error(f"--steps={args.steps} is invalid: expected at least 1.")
-    overrides = [o for o in OmegaConf.load(overrides_file) if not o.startswith("algo.networks.model_body_frame=")]
+    overrides = list(OmegaConf.load(overrides_file))
     cfg = compose_run(overrides)
     if cfg.algo.name != "soft_barrier" or cfg.algo.model != "learned":
         parser.error(f"{args.run_dir} is a {cfg.algo.name} run (model: {cfg.algo.get('model')}): this needs a soft-barrier run "
@@ -68,32 +81,59 @@ def main() -> None:
     frames, envs = run.frames_per_batch, run.real_env.batch_size[0]
     logged = log_history(run.trainer).get("model/heldout_nll_gap", [])
     available = data.shape[0] // frames
-    bad = [k for k in args.batches if not 1 <= k < available]
+    first = max(int(cfg.algo.init_random_batches), 1)          # the batches of the loop's first iteration
+    low = first if args.fit == "warm" else 1
+    bad = [k for k in args.batches if not low <= k < available]
     if bad:
-        parser.error(f"--batches {bad} are out of range: the run holds batches 0..{available - 1}, and k >= 1 needs one before it.")
-    first_policy = available - len(logged) + 1 if logged else None   # the log's entry 1 is the first policy batch
+        parser.error(f"--batches {bad} are out of range: the run holds batches 0..{available - 1}, and the first "
+                     f"scored batch is {low} ({args.fit} fits).")
+    batches = list(range(first, max(args.batches) + 1)) if args.fit == "warm" else args.batches
+    kept = [o for o in overrides if not o.startswith("algo.networks.model_body_frame=")] + list(args.override)
     print(f"{args.run_dir}: {cfg.env.real.name}, seed {cfg.seed}; {available} batches of {frames:,} real transitions; "
-          f"fits of at most {args.steps} steps, seed {args.seed}; torch threads {torch.get_num_threads()}")
-    print("| batch k | frame | gap to the true density | its standard error | NLL | fit steps | fit time (s) | the run's logged gap |")
+          f"{args.fit} fits ({'at most ' + str(args.steps) + ' steps' if args.fit == 'scratch' else 'the loop' + chr(39) + 's'}), "
+          f"seeds {args.seeds}, overrides {args.override}; torch threads {torch.get_num_threads()}")
+    print("| batch k | frame | fit seed | gap to the true density | its standard error | NLL | fit steps | the run's logged gap |")
     print("|---|---|---|---|---|---|---|---|")
-    start = time.perf_counter()
+
+    def reference(k: int) -> str:
+        index = k - first + 1                                  # the log's entry 1 is the first iteration after the first
+        return f"{logged[index]:.3f}" if 1 <= index < len(logged) else ""
+
+    def fresh_stepper(body: str, scratch: Path):
+        fresh, _ = build_run(compose_run([*kept, f"algo.networks.model_body_frame={body}"]), scratch)
+        return fresh.trainer.optimization_stepper
+
+    start, series = time.perf_counter(), {}
     with tempfile.TemporaryDirectory() as scratch:
-        for k in args.batches:
-            for body in FRAMES[args.frames]:
-                fresh, _ = build_run(compose_run([*overrides, f"algo.networks.model_body_frame={body}"]), Path(scratch) / f"{k}_{body}")
-                stepper = fresh.trainer.optimization_stepper
-                buffer = ReplayBuffer(storage=LazyTensorStorage(k * frames))
-                buffer.extend(data[: k * frames])
-                stepper.replay_buffer = buffer
-                torch.manual_seed(args.seed * 100_003 + k)
-                t = time.perf_counter()
-                fit = stepper.fit_model(args.steps, int(cfg.algo.loop.model_batch_size), lr=float(cfg.algo.loop.model_lr))
-                seconds = time.perf_counter() - t
-                score = stepper.heldout_scores(data[k * frames : (k + 1) * frames].reshape(envs, -1))
-                index = None if first_policy is None else k - first_policy + 1
-                reference = f"{logged[index]:.3f}" if index is not None and 1 <= index < len(logged) else ""
-                print(f"| {k} | {'body' if body == 'true' else 'state'} | {score['heldout_nll_gap']:.3f} | {score['heldout_nll_gap_stderr']:.3f} "
-                      f"| {score['heldout_nll']:.2f} | {len(fit.nll)} | {seconds:.0f} | {reference} |", flush=True)
+        for body in FRAMES[args.frames]:
+            frame = "body" if body == "true" else "state"
+            for seed in args.seeds:
+                if args.fit == "warm":
+                    stepper = fresh_stepper(body, Path(scratch) / f"warm_{body}_{seed}")
+                    stepper.replay_buffer = buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
+                    buffer.extend(data[: first * frames])
+                    torch.manual_seed(seed)
+                    stepper._fit_model(0)
+                for k in batches:
+                    batch = data[k * frames : (k + 1) * frames]
+                    if args.fit == "scratch":
+                        stepper = fresh_stepper(body, Path(scratch) / f"{k}_{body}_{seed}")
+                        stepper.replay_buffer = ReplayBuffer(storage=LazyTensorStorage(k * frames))
+                        stepper.replay_buffer.extend(data[: k * frames])
+                        torch.manual_seed(seed * 100_003 + k)
+                        fit = stepper.fit_model(args.steps, int(cfg.algo.loop.model_batch_size), lr=float(cfg.algo.loop.model_lr))
+                    score = stepper.heldout_scores(batch.reshape(envs, -1))
+                    if args.fit == "warm":
+                        buffer.extend(batch)
+                        fit = stepper._fit_model(frames)
+                    series.setdefault((frame, seed), []).append(score["heldout_nll_gap"])
+                    print(f"| {k} | {frame} | {seed} | {score['heldout_nll_gap']:.3f} | {score['heldout_nll_gap_stderr']:.3f} "
+                          f"| {score['heldout_nll']:.2f} | {len(fit.nll)} | {reference(k)} |", flush=True)
+    if args.fit == "warm":
+        for (frame, seed), gaps in series.items():
+            rises = [b - a for a, b in zip(gaps, gaps[1:]) if b > a]
+            print(f"{frame} frame, fit seed {seed}: gap {gaps[0]:.2f} -> {gaps[-1]:.2f}, {len(rises)} rises of {len(gaps) - 1} steps, "
+                  f"largest {max(rises, default=0.0):.2f} nats")
     print(f"0 real env steps (the run's batches replayed); {time.perf_counter() - start:.0f} s")
 
 
