@@ -335,7 +335,7 @@ class NeuralSDE(nn.Module):
         return torch.maximum(torch.minimum(state, self.clamp_high), self.clamp_low)
 
     def _state_input(self, state: torch.Tensor) -> torch.Tensor:
-        """What the networks read of ``state``: the clamped normalised state, the angles as ``sin`` there and ``cos`` appended."""
+        """What the networks read of ``state``: the clamped normalised state, the angles as ``sin`` there and ``cos`` appended, then the frame's features."""
         s = self.state_norm(self._clamped(state))
         if self.input_clip is not None:
             s = s.clamp(-self.input_clip, self.input_clip)
