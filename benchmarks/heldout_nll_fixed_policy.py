@@ -29,12 +29,11 @@ import time
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from sbrl.train import CONFIG_DIR, build_run
+from finished_run import learned_soft_barrier_run, rises
+from sbrl.train import build_run
 from sbrl.trainers.algorithms.common import exploration_policy
 
 
@@ -46,17 +45,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.batches < 2:
         parser.error(f"--batches={args.batches} is invalid: expected at least 2 (a rise needs two batches).")
-    overrides = args.run_dir / ".hydra" / "overrides.yaml"
-    if not overrides.is_file():
-        parser.error(f"{args.run_dir} holds no .hydra/overrides.yaml: pass the directory sbrl-train wrote (hydra.run.dir).")
-    # the run's command line composed with today's config, so a run written before a config key existed still builds
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
-        cfg = compose("train", overrides=list(OmegaConf.load(overrides)))
-    if cfg.algo.name != "soft_barrier" or cfg.algo.model != "learned":
-        parser.error(f"{args.run_dir} is a {cfg.algo.name} run (model: {cfg.algo.get('model')}): this needs a soft-barrier run "
-                     "with a learned model (algo.model=learned).")
-    if not (args.run_dir / cfg.checkpoint.file).is_file():
-        parser.error(f"{args.run_dir} holds no checkpoint ({cfg.checkpoint.file}); run or resume sbrl-train there first.")
+    _, cfg = learned_soft_barrier_run(parser, args.run_dir)
     torch.set_num_threads(int(cfg.threads))
     run, _ = build_run(cfg, args.run_dir)
     stepper = run.trainer.optimization_stepper
@@ -91,8 +80,8 @@ def main() -> None:
         torch.manual_seed(args.seed * 100_003 + k)
         stepper._fit_model(batch.numel())
     for name, series in (("NLL", scores), ("gap", gaps)):
-        rises = [b - a for a, b in zip(series, series[1:]) if b > a]
-        print(f"{name} rises: {len(rises)} of {len(series) - 1} steps, largest {max(rises, default=0.0):.2f} nats; "
+        up = rises(series)
+        print(f"{name} rises: {len(up)} of {len(series) - 1} steps, largest {max(up, default=0.0):.2f} nats; "
               f"first {series[0]:.2f}, last {series[-1]:.2f}")
     print(f"{args.batches * run.frames_per_batch:,} real env steps; {time.perf_counter() - start:.0f} s")
 

@@ -37,19 +37,13 @@ import time
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from sbrl.train import CONFIG_DIR, build_run
+from finished_run import compose_run, learned_soft_barrier_run, rises
+from sbrl.train import build_run
 from sbrl.trainers.trainer_state import log_history
 
 FRAMES = {"state": ["false"], "body": ["true"], "both": ["false", "true"]}
-
-
-def compose_run(overrides: list[str]):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
-        return compose("train", overrides=overrides)
 
 
 def main() -> None:
@@ -63,18 +57,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="fit seeds (default 0)")
     parser.add_argument("--override", nargs="*", default=[], help="extra config overrides for the replayed model phase (e.g. algo.loop.model_steps=1000)")
     args = parser.parse_args()
-    overrides_file = args.run_dir / ".hydra" / "overrides.yaml"
-    if not overrides_file.is_file():
-        parser.error(f"{args.run_dir} holds no .hydra/overrides.yaml: pass the directory sbrl-train wrote (hydra.run.dir).")
     if args.steps < 1:
         parser.error(f"--steps={args.steps} is invalid: expected at least 1.")
-    overrides = list(OmegaConf.load(overrides_file))
-    cfg = compose_run(overrides)
-    if cfg.algo.name != "soft_barrier" or cfg.algo.model != "learned":
-        parser.error(f"{args.run_dir} is a {cfg.algo.name} run (model: {cfg.algo.get('model')}): this needs a soft-barrier run "
-                     "with a learned model (algo.model=learned).")
-    if not (args.run_dir / cfg.checkpoint.file).is_file():
-        parser.error(f"{args.run_dir} holds no checkpoint ({cfg.checkpoint.file}); run or resume sbrl-train there first.")
+    overrides, cfg = learned_soft_barrier_run(parser, args.run_dir)
     torch.set_num_threads(int(cfg.threads))
     run, _ = build_run(cfg, args.run_dir)                     # restores the checkpoint: its replay buffer and log
     data = run.trainer.optimization_stepper.replay_buffer[:]
@@ -131,9 +116,9 @@ def main() -> None:
                           f"| {score['heldout_nll']:.2f} | {len(fit.nll)} | {reference(k)} |", flush=True)
     if args.fit == "warm":
         for (frame, seed), gaps in series.items():
-            rises = [b - a for a, b in zip(gaps, gaps[1:]) if b > a]
-            print(f"{frame} frame, fit seed {seed}: gap {gaps[0]:.2f} -> {gaps[-1]:.2f}, {len(rises)} rises of {len(gaps) - 1} steps, "
-                  f"largest {max(rises, default=0.0):.2f} nats")
+            up = rises(gaps)
+            print(f"{frame} frame, fit seed {seed}: gap {gaps[0]:.2f} -> {gaps[-1]:.2f}, {len(up)} rises of {len(gaps) - 1} steps, "
+                  f"largest {max(up, default=0.0):.2f} nats")
     print(f"0 real env steps (the run's batches replayed); {time.perf_counter() - start:.0f} s")
 
 
