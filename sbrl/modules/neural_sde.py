@@ -336,14 +336,15 @@ class NeuralSDE(nn.Module):
 
     def _state_input(self, state: torch.Tensor) -> torch.Tensor:
         """What the networks read of ``state``: the clamped normalised state, the angles as ``sin`` there and ``cos`` appended, then the frame's features."""
-        s = self.state_norm(self._clamped(state))
+        clamped = self._clamped(state)
+        s = self.state_norm(clamped)
         if self.input_clip is not None:
             s = s.clamp(-self.input_clip, self.input_clip)
         if self.angles:
             s = torch.cat((torch.where(self._angle_mask, torch.sin(state), s), torch.cos(state[..., list(self.angles)])), dim=-1)
         if self.frame is None:
             return s
-        extra = self.frame.features(self._clamped(state))
+        extra = self.frame.features(clamped)
         if self.input_clip is not None:
             extra = extra.clamp(-self.input_clip, self.input_clip)
         return torch.cat((s, extra), dim=-1)
