@@ -21,10 +21,11 @@ exactly as the loop does (``SoftBarrierStepper.heldout_scores``). Two ways to fi
   that a replay does not show is the fit's noise, not the policy's move.
 
 ``--frames`` picks the model's frame: ``state`` (``algo.networks.model_body_frame=false``), ``body``
-(true) or ``both``, side by side on the same data and seeds. Nothing of the run is written.
+(true), ``invariant`` (also ``algo.networks.model_frame_invariant=true``), ``both`` (state and body)
+or ``all``; several names run side by side on the same data and seeds (``--frames body invariant``). Nothing of the run is written.
 
 It prints, per batch, frame and seed, the gap to the true density on the noisy coordinates (nats,
-with its standard error clustered by episode), the NLL, the fit's steps and the run's own logged gap
+with its standard error clustered by episode), the NLL and its noise-free coordinates' share, the fit's steps and the run's own logged gap
 at that batch, then the rises of each warm series, with torch.get_num_threads(). No real env step is
 taken: the batches are the run's.
 """
@@ -43,7 +44,13 @@ from finished_run import compose_run, learned_soft_barrier_run, rises
 from sbrl.train import build_run
 from sbrl.trainers.trainer_state import log_history
 
-FRAMES = {"state": ["false"], "body": ["true"], "both": ["false", "true"]}
+# each frame's model overrides; --frames picks one, or several side by side
+FRAME_OVERRIDES = {
+    "state": ["algo.networks.model_body_frame=false", "algo.networks.model_frame_invariant=false"],
+    "body": ["algo.networks.model_body_frame=true", "algo.networks.model_frame_invariant=false"],
+    "invariant": ["algo.networks.model_body_frame=true", "algo.networks.model_frame_invariant=true"],
+}
+FRAMES = {**{name: [name] for name in FRAME_OVERRIDES}, "both": ["state", "body"], "all": list(FRAME_OVERRIDES)}
 
 
 def main() -> None:
@@ -53,7 +60,7 @@ def main() -> None:
                         help="scratch: the batches k to score (fitted on 0..k-1); warm: scored up to the largest")
     parser.add_argument("--fit", choices=("scratch", "warm"), default="scratch", help="a fresh fit per batch, or the loop's warm-started fits (default scratch)")
     parser.add_argument("--steps", type=int, default=1500, help="scratch: at most this many model steps per fit (default 1500); warm: algo.loop.model_steps")
-    parser.add_argument("--frames", choices=sorted(FRAMES), default="both", help="the model's frame (default both)")
+    parser.add_argument("--frames", choices=sorted(FRAMES), nargs="+", default=["both"], help="the model's frames, side by side (default both: state and body)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="fit seeds (default 0)")
     parser.add_argument("--override", nargs="*", default=[], help="extra config overrides for the replayed model phase (e.g. algo.loop.model_steps=1000)")
     args = parser.parse_args()
@@ -73,28 +80,28 @@ def main() -> None:
         parser.error(f"--batches {bad} are out of range: the run holds batches 0..{available - 1}, and the first "
                      f"scored batch is {low} ({args.fit} fits).")
     batches = list(range(first, max(args.batches) + 1)) if args.fit == "warm" else args.batches
-    kept = [o for o in overrides if not o.startswith("algo.networks.model_body_frame=")] + list(args.override)
+    frame_keys = ("algo.networks.model_body_frame=", "algo.networks.model_frame_invariant=")
+    kept = [o for o in overrides if not o.startswith(frame_keys)] + list(args.override)
     print(f"{args.run_dir}: {cfg.env.real.name}, seed {cfg.seed}; {available} batches of {frames:,} real transitions; "
           f"{args.fit} fits ({'at most ' + str(args.steps) + ' steps' if args.fit == 'scratch' else 'the loop' + chr(39) + 's'}), "
           f"seeds {args.seeds}, overrides {args.override}; torch threads {torch.get_num_threads()}")
-    print("| batch k | frame | fit seed | gap to the true density | its standard error | NLL | fit steps | the run's logged gap |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| batch k | frame | fit seed | gap to the true density | its standard error | NLL | NLL, noise-free coordinates | fit steps | the run's logged gap |")
+    print("|---|---|---|---|---|---|---|---|---|")
 
     def reference(k: int) -> str:
         index = k - first + 1                                  # the log's entry 1 is the first iteration after the first
         return f"{logged[index]:.3f}" if 1 <= index < len(logged) else ""
 
-    def fresh_stepper(body: str, scratch: Path):
-        fresh, _ = build_run(compose_run([*kept, f"algo.networks.model_body_frame={body}"]), scratch)
+    def fresh_stepper(frame: str, scratch: Path):
+        fresh, _ = build_run(compose_run([*kept, *FRAME_OVERRIDES[frame]]), scratch)
         return fresh.trainer.optimization_stepper
 
     start, series = time.perf_counter(), {}
     with tempfile.TemporaryDirectory() as scratch:
-        for body in FRAMES[args.frames]:
-            frame = "body" if body == "true" else "state"
+        for frame in dict.fromkeys(f for name in args.frames for f in FRAMES[name]):
             for seed in args.seeds:
                 if args.fit == "warm":
-                    stepper = fresh_stepper(body, Path(scratch) / f"warm_{body}_{seed}")
+                    stepper = fresh_stepper(frame, Path(scratch) / f"warm_{frame}_{seed}")
                     stepper.replay_buffer = buffer = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
                     buffer.extend(data[: first * frames])
                     torch.manual_seed(seed)
@@ -102,7 +109,7 @@ def main() -> None:
                 for k in batches:
                     batch = data[k * frames : (k + 1) * frames]
                     if args.fit == "scratch":
-                        stepper = fresh_stepper(body, Path(scratch) / f"{k}_{body}_{seed}")
+                        stepper = fresh_stepper(frame, Path(scratch) / f"{k}_{frame}_{seed}")
                         stepper.replay_buffer = ReplayBuffer(storage=LazyTensorStorage(k * frames))
                         stepper.replay_buffer.extend(data[: k * frames])
                         torch.manual_seed(seed * 100_003 + k)
@@ -113,7 +120,7 @@ def main() -> None:
                         fit = stepper._fit_model(frames)
                     series.setdefault((frame, seed), []).append(score["heldout_nll_gap"])
                     print(f"| {k} | {frame} | {seed} | {score['heldout_nll_gap']:.3f} | {score['heldout_nll_gap_stderr']:.3f} "
-                          f"| {score['heldout_nll']:.2f} | {len(fit.nll)} | {reference(k)} |", flush=True)
+                          f"| {score['heldout_nll']:.2f} | {score['heldout_nll_noise_free']:.2f} | {len(fit.nll)} | {reference(k)} |", flush=True)
     if args.fit == "warm":
         for (frame, seed), gaps in series.items():
             up = rises(gaps)

@@ -180,6 +180,10 @@ class SoftBarrierNetworks:
     # quadrotor's: the velocity block turned by R(q), the networks also read v and gravity in body coordinates;
     # NeuralSDE's frame), so what the network learns of a body-frame force holds at attitudes it has not seen
     model_body_frame: bool = False
+    # true (with model_body_frame): the networks read only the body rates and the frame's body-frame velocity and
+    # gravity, not the position or the attitude, and the quaternion's drift is written in the body frame too
+    # (RigidBodyFrame's invariant): the model is the same at every place and heading about gravity's axis
+    model_frame_invariant: bool = False
     barrier_hidden: int = 64
     barrier_depth: int = 3
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from sbrl.envs import make_system
-from sbrl.envs.rigid_body import RigidBodyFrame, quat_rotate
+from sbrl.envs.rigid_body import RigidBodyFrame, quat_multiply, quat_rotate
 from sbrl.modules import NeuralSDE, NeuralSDEEnsemble
 from sbrl.objectives import SDEModelLoss
 
@@ -52,10 +52,55 @@ def test_the_frame_turns_the_velocity_block_and_reads_velocity_and_gravity_in_bo
     # a turn about gravity's axis leaves gravity's body coordinates as they were
     yaw = torch.tensor([math.cos(0.4), math.sin(0.4), 0.0, 0.0])   # 0.8 rad about the rocket's height axis (x)
     turned = s.clone()
-    from sbrl.envs.rigid_body import quat_multiply
-
     turned[:, 6:10] = quat_multiply(yaw.expand(64, 4), s[:, 6:10])
     assert torch.allclose(frame.features(turned)[:, 3:], features[:, 3:], atol=1e-5)
+
+
+def moved(system, s, shift, angle):
+    """``s`` moved by ``shift`` and turned by ``angle`` about gravity's axis, with the quaternion that turn."""
+    axis = system.model_frame().down
+    turn = torch.cat((torch.tensor([math.cos(angle / 2)]), math.sin(angle / 2) * axis)).expand(*s.shape[:-1], 4)
+    out = s.clone()
+    out[..., :3] = quat_rotate(turn, s[..., :3]) + torch.as_tensor(shift)
+    out[..., 3:6] = quat_rotate(turn, s[..., 3:6])
+    out[..., 6:10] = quat_multiply(turn, s[..., 6:10])
+    return out, turn
+
+
+@pytest.mark.parametrize("name, members", [("rocket", 1), ("quadrotor", 3)])
+def test_the_invariant_frame_gives_the_same_model_at_every_place_and_heading(name, members):
+    system = make_system(name)
+    frame = system.model_frame(invariant=True)
+    assert frame.kept_coordinates == (10, 11, 12) and make_system(name).model_frame().kept_coordinates is None
+    data = transitions(system, 256, torch.Generator().manual_seed(2), 0.0, 1.0)
+    s, a, s2 = data["observation"], data["action"], data["next", "observation"]
+    kwargs = dict(hidden=16, depth=1, drift_prior=system.kinematics, frame=frame, input_clip=None)
+    sde = NeuralSDE(13, system.action_dim, **kwargs) if members == 1 else NeuralSDEEnsemble(13, system.action_dim, members=members, **kwargs)
+    sde.fit_normalization(s, a, s2, dt=system.dt)
+    assert sde.state_features == 3 + 6
+    # the position and quaternion blocks turn too, and to_world undoes to_body
+    x = torch.randn(256, 13)
+    assert torch.allclose(frame.to_world(s, frame.to_body(s, x)), x, atol=1e-5)
+    assert torch.allclose(quat_multiply(s[:, 6:10], frame.to_body(s, x)[:, 6:10]), x[:, 6:10], atol=1e-5)
+    with torch.no_grad():
+        other, turn = moved(system, s, [3.0, -2.0, 1.0], 0.9)
+        f, g = sde.drift(s, a), sde.drift(other, a)
+        # the drift is equivariant: its vector blocks turn with the body, its rates do not change
+        assert torch.allclose(quat_rotate(turn, f[..., :3]), g[..., :3], atol=1e-4)
+        assert torch.allclose(quat_rotate(turn, f[..., 3:6]), g[..., 3:6], atol=1e-4)
+        assert torch.allclose(quat_multiply(turn, f[..., 6:10]), g[..., 6:10], atol=1e-4)
+        assert torch.allclose(f[..., 10:], g[..., 10:], atol=1e-4)
+        assert torch.allclose(sde.diffusion(s), sde.diffusion(other), atol=1e-5)
+        # one diffusion per turning block: position, velocity, quaternion
+        sigma = sde.diffusion(s)
+        for block in ((0, 1, 2), (3, 4, 5), (6, 7, 8, 9)):
+            assert torch.allclose(sigma[..., list(block)], sigma[..., block[:1]].expand(*sigma.shape[:-1], len(block)))
+        # a turn about another axis is a new situation: the drift's rates change
+        tilted, _ = moved(system, s, [0.0, 0.0, 0.0], 0.0)
+        tilted[:, 6:10] = quat_multiply(torch.tensor([math.cos(0.45), 0.0, math.sin(0.45), 0.0]).expand(256, 4), s[:, 6:10])
+        assert not torch.allclose(sde.drift(tilted, a)[..., 10:], f[..., 10:], atol=1e-3)
+        sde.refit_state_normalization(3 * s + 1)
+        assert torch.allclose(sde.drift(s, a), f, atol=1e-4)
 
 
 def test_a_frame_with_bad_arguments_is_refused():
@@ -68,6 +113,11 @@ def test_a_frame_with_bad_arguments_is_refused():
     with pytest.raises(TypeError, match="frame must have out_features, features, to_body and to_world"):
         NeuralSDE(13, 3, frame=object())
     assert make_system("sde2d").model_frame() is None and make_system("cartpole").model_frame() is None
+    with pytest.raises(TypeError, match="invariant='yes' must be a bool"):
+        RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant="yes")
+    invariant = make_system("rocket").model_frame(invariant=True)
+    with pytest.raises(ValueError, match=r"angles=\(0,\) and a frame that keeps only \(10, 11, 12\)"):
+        NeuralSDE(13, 3, frame=invariant, angles=(0,))
 
 
 @pytest.mark.parametrize("members", [1, 3])
@@ -94,6 +144,22 @@ def test_the_networks_drift_is_in_the_frame_and_the_ensemble_and_the_refit_keep_
         assert torch.allclose(sde.drift(s, a), drift, atol=1e-4)
 
 
+def fitted_rocket_model(system, train, frame):
+    """The known answers' model: one network of width 64 with the kinematics prior and ``frame``, 300 Adam steps on ``train`` (seed 0)."""
+    torch.manual_seed(0)
+    sde = NeuralSDE(13, 3, hidden=64, depth=2, drift_prior=system.kinematics, frame=frame)
+    sde.fit_normalization(train["observation"], train["action"], train["next", "observation"], system.dt,
+                          state_box=system.safety_spec.state_box(), action_box=(system.action_low, system.action_high))
+    loss = SDEModelLoss(sde, dt=system.dt)
+    optimizer = torch.optim.Adam(sde.parameters(), 1e-3)
+    for _ in range(300):
+        batch = train[torch.randint(0, train.shape[0], (256,))]
+        optimizer.zero_grad()
+        loss(batch)["loss_model_nll"].backward()
+        optimizer.step()
+    return loss
+
+
 def test_the_body_frame_fits_the_rocket_several_times_closer_to_the_true_density():
     """Known answer: the same networks and steps on the rocket's transitions, with and without the body frame.
 
@@ -108,17 +174,7 @@ def test_the_body_frame_fits_the_rocket_several_times_closer_to_the_true_density
     tests = [transitions(system, 1024, generator, 0.0, 0.5), transitions(system, 1024, generator, 0.5, 0.7)]
     gaps = {}
     for name, frame in (("plain", None), ("body", system.model_frame())):
-        torch.manual_seed(0)
-        sde = NeuralSDE(13, 3, hidden=64, depth=2, drift_prior=system.kinematics, frame=frame)
-        sde.fit_normalization(train["observation"], train["action"], train["next", "observation"], system.dt,
-                              state_box=system.safety_spec.state_box(), action_box=(system.action_low, system.action_high))
-        loss = SDEModelLoss(sde, dt=system.dt)
-        optimizer = torch.optim.Adam(sde.parameters(), 1e-3)
-        for _ in range(300):
-            batch = train[torch.randint(0, 4096, (256,))]
-            optimizer.zero_grad()
-            loss(batch)["loss_model_nll"].backward()
-            optimizer.step()
+        loss = fitted_rocket_model(system, train, frame)
         with torch.no_grad():
             gaps[name] = [
                 float(system.nll_gap(loss.member_nll(d, coordinates=True).mean(0), d["observation"], d["action"], d["next", "observation"]).sum(-1).mean())
@@ -138,7 +194,7 @@ def train_config(*overrides):
 
 
 def test_model_body_frame_reaches_the_model_and_a_system_without_one_is_rejected(tmp_path):
-    from sbrl.train import build_run
+    from sbrl.train import build_run, check_train_config
 
     run, _ = build_run(train_config("env=rocket", "algo.networks.model_body_frame=true"), tmp_path / "a")
     assert isinstance(run.model_loss.sde.frame, RigidBodyFrame)
@@ -146,3 +202,38 @@ def test_model_body_frame_reaches_the_model_and_a_system_without_one_is_rejected
     assert plain.model_loss.sde.frame is None
     with pytest.raises(ValueError, match="model_body_frame=true, but the system 'cartpole' has no body frame"):
         build_run(train_config("env=cartpole", "algo.networks.model_body_frame=true"), tmp_path / "c")
+    invariant, _ = build_run(train_config("env=rocket", "algo.networks.model_body_frame=true", "algo.networks.model_frame_invariant=true"), tmp_path / "d")
+    assert invariant.model_loss.sde.frame.kept_coordinates == (10, 11, 12) and not run.model_loss.sde.frame.invariant
+    with pytest.raises(ValueError, match="model_frame_invariant=true needs algo.networks.model_body_frame=true"):
+        check_train_config(train_config("env=rocket", "algo.networks.model_frame_invariant=true"))
+
+
+def test_the_invariant_frame_fits_the_rocket_as_well_where_it_has_never_been():
+    """Known answer: trained at positions in [-2, 2]^3 and one range of headings, scored 6 m away and turned by 1.5 rad about gravity.
+
+    The gap to the true density (r and v) and the NLL of the noise-free coordinates (q and w) on
+    fresh transitions, for the body frame and the invariant frame (the same networks, 300 steps).
+    Measured on seeds 0-2: the body frame 1.11-1.23 nats near and 5.0-8.0 far, with noise-free NLLs
+    of -44.0 to -44.2 near and -13.9 to -17.4 far; the invariant frame 0.71-1.55 and -41.1 to -41.4,
+    the same near and far.
+    """
+    system = make_system("rocket")
+    generator = torch.Generator().manual_seed(0)
+    train = transitions(system, 4096, generator, 0.0, 0.5)
+    near = transitions(system, 1024, generator, 0.0, 0.5)
+    far = near.clone()
+    for key in ("observation", ("next", "observation")):
+        far[key], _ = moved(system, near[key], [6.0, -6.0, 6.0], 1.5)
+    free = [i for i in range(13) if i not in system.noisy_dims]
+    scores = {}
+    for name, frame in (("body", system.model_frame()), ("invariant", system.model_frame(invariant=True))):
+        loss = fitted_rocket_model(system, train, frame)
+        with torch.no_grad():
+            scores[name] = []
+            for d in (near, far):
+                per = loss.member_nll(d, coordinates=True).mean(0)
+                gap = system.nll_gap(per, d["observation"], d["action"], d["next", "observation"]).sum(-1).mean()
+                scores[name].append((float(gap), float(per[..., free].sum(-1).mean())))
+    (body_near, body_far), (inv_near, inv_far) = scores["body"], scores["invariant"]
+    assert abs(inv_far[0] - inv_near[0]) < 0.01 and abs(inv_far[1] - inv_near[1]) < 0.05, scores
+    assert inv_far[0] < 0.3 * body_far[0] and inv_far[1] < body_far[1] - 10.0, scores

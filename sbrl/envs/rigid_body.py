@@ -96,9 +96,23 @@ class RigidBodyFrame:
     needs is then constant in the attitude. Only the layout and the direction of gravity are used,
     as in :class:`~sbrl.control.BodyFrameFeatures`; no mass, inertia or force law.
 
+    With ``invariant=True`` the networks read only what does not change when the body is moved or
+    turned about gravity's axis, which leaves a rigid body's dynamics in a uniform field as they
+    are: the body rates ``w`` (:attr:`kept_coordinates`) and the two body-frame features, not the
+    position or the attitude itself. The drift's position block is then also written in body
+    coordinates, and its quaternion block as a body rate ``q^-1 (x) x_q`` (:meth:`to_world` turns
+    them back by ``R(q)`` and ``q (x)``): ``r_dot = v`` is ``R(q)`` times the velocity feature, and the
+    kinematics ``1/2 q (x) (0, w)`` and the renormalisation after an Euler step are ``q (x)`` a
+    function of ``w`` alone, so the drift is equivariant under those moves. So that the transition
+    density is too, the diagonal diffusion is one value per turning block (:attr:`isotropic_blocks`:
+    position, velocity, quaternion), as the rocket's and the quadrotor's noise is. What the model learns at one place and heading then holds at every
+    other, where a moving policy arrives.
+
     Args:
         down: gravity's direction in the inertial frame, 3 entries (normalised here).
         velocity_scale (float): the velocity feature is ``R(q)^T v / velocity_scale`` (S's half-width of v).
+        invariant (bool): the networks read only ``w`` and the features (see above). Default ``False``:
+            they read the whole state beside the features, and the quaternion block is not turned.
 
     Example:
         >>> frame = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0)
@@ -108,23 +122,36 @@ class RigidBodyFrame:
         >>> x = torch.randn(2, 13)
         >>> torch.allclose(frame.to_world(s, frame.to_body(s, x)), x)
         True
+        >>> invariant = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant=True)
+        >>> invariant.kept_coordinates, torch.allclose(invariant.to_world(s, invariant.to_body(s, x)), x)
+        ((10, 11, 12), True)
     """
 
     out_features = 6
 
-    def __init__(self, down, velocity_scale: float):
+    def __init__(self, down, velocity_scale: float, invariant: bool = False):
         down = torch.as_tensor(down, dtype=torch.float32).reshape(-1)
         if down.shape != (3,) or not bool(torch.isfinite(down).all()) or float(down.norm()) == 0.0:
             raise ValueError(f"down={down.tolist()!r} must be a finite, nonzero 3-vector (gravity's direction).")
         if not velocity_scale > 0:
             raise ValueError(f"velocity_scale={velocity_scale!r} must be > 0 (S's half-width of the velocity).")
+        if not isinstance(invariant, bool):
+            raise TypeError(f"invariant={invariant!r} must be a bool.")
         self.down = down / down.norm()
         self.velocity_scale = float(velocity_scale)
+        self.invariant = invariant
+        # the state coordinates the networks read beside the features (None: all of them)
+        self.kept_coordinates = (10, 11, 12) if invariant else None
+        # the blocks that turn with the body, whose diffusion must then be the same in each direction
+        self.isotropic_blocks = ((0, 1, 2), (3, 4, 5), (6, 7, 8, 9)) if invariant else None
 
     def _rotated(self, q: torch.Tensor, x: torch.Tensor, inverse: bool) -> torch.Tensor:
         q = q.expand(*x.shape[:-1], 4)
-        v = quat_rotate(quat_conjugate(q) if inverse else q, x[..., 3:6])
-        return torch.cat((x[..., :3], v, x[..., 6:]), -1)
+        turn = quat_conjugate(q) if inverse else q
+        v = quat_rotate(turn, x[..., 3:6])
+        if not self.invariant:
+            return torch.cat((x[..., :3], v, x[..., 6:]), -1)
+        return torch.cat((quat_rotate(turn, x[..., :3]), v, quat_multiply(turn, x[..., 6:10]), x[..., 10:]), -1)
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
         """``(R(q)^T v / velocity_scale, R(q)^T down)``, ``(*batch, 6)``."""
@@ -133,11 +160,11 @@ class RigidBodyFrame:
         return torch.cat((velocity, quat_rotate(inverse, self.down.to(state).expand_as(velocity))), -1)
 
     def to_body(self, state: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """``x`` with its velocity block ``x[..., 3:6]`` in body coordinates (``R(q)^T``); ``x`` may carry leading dimensions before the state's."""
+        """``x`` with its velocity block ``x[..., 3:6]`` in body coordinates (``R(q)^T``), and with ``invariant`` its position block too and its quaternion block as ``q^-1 (x) x[..., 6:10]``; ``x`` may carry leading dimensions before the state's."""
         return self._rotated(state[..., 6:10], x, inverse=True)
 
     def to_world(self, state: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """The inverse of :meth:`to_body`: the velocity block turned by ``R(q)``."""
+        """The inverse of :meth:`to_body` (for unit ``q``): the velocity block turned by ``R(q)``, with ``invariant`` the position block too and the quaternion block by ``q (x)``."""
         return self._rotated(state[..., 6:10], x, inverse=False)
 
 
@@ -232,9 +259,9 @@ class RigidBodySystem(ControlSystem):
     def project(self, state):
         return normalize_quaternion(state)
 
-    def model_frame(self) -> RigidBodyFrame:
-        """The body frame (:class:`RigidBodyFrame`), the velocity feature scaled by S's half-width of v (10)."""
-        return RigidBodyFrame(self.gravity, velocity_scale=10.0)
+    def model_frame(self, invariant: bool = False) -> RigidBodyFrame:
+        """The body frame (:class:`RigidBodyFrame`, ``invariant`` passed on), the velocity feature scaled by S's half-width of v (10)."""
+        return RigidBodyFrame(self.gravity, velocity_scale=10.0, invariant=invariant)
 
     def kinematics(self, state):
         """``(v, 0, 1/2 q (x) (0, w), 0)``: the position moves with the velocity, the attitude with the rates.

@@ -105,13 +105,15 @@ class ControlSystem(nn.Module):
         """
         return None
 
-    def model_frame(self):
+    def model_frame(self, invariant: bool = False):
         """The frame a learned model's drift is best written in, or ``None`` (the state's own coordinates).
 
         An object with ``out_features`` (int), ``features(state)`` (extra network inputs,
         ``(*batch, out_features)``), ``to_body(state, x)`` and ``to_world(state, x)`` (a drift-shaped
-        ``(*batch, state_dim)`` vector into that frame and back): :class:`~sbrl.modules.NeuralSDE`'s
-        ``frame``. Like :meth:`kinematics` it may use the state's layout and definition only, no
+        ``(*batch, state_dim)`` vector into that frame and back) and ``kept_coordinates`` (the state
+        coordinates the networks still read, ``None`` for all): :class:`~sbrl.modules.NeuralSDE`'s
+        ``frame``. ``invariant``: the networks read only what the dynamics' symmetries leave
+        unchanged. Like :meth:`kinematics` it may use the state's layout and definition only, no
         mass, force or coefficient. ``None`` here.
         """
         return None

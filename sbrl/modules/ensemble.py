@@ -114,7 +114,7 @@ class NeuralSDEEnsemble(NeuralSDE):
         if self.deterministic:
             return torch.zeros(self.members, *state.shape, device=state.device, dtype=state.dtype)
         raw = self.diffusion_net(self._stacked(self._state_input(state)))
-        return (self.diffusion_floor + self.diffusion_scale * F.softplus(raw)).reshape(self.members, *state.shape)
+        return self._isotropic(self.diffusion_floor + self.diffusion_scale * F.softplus(raw)).reshape(self.members, *state.shape)
 
     def member_transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member's Euler step Gaussian: means and stds ``(E, *batch, state_dim)``."""

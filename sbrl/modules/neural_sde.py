@@ -137,7 +137,10 @@ class NeuralSDE(nn.Module):
             :class:`~sbrl.envs.rigid_body.RigidBodyFrame`): the networks also read
             ``frame.features(s)`` (after the clamp box, bounded by ``input_clip``), their output is a
             drift in that frame, turned back by ``frame.to_world(s, .)``, and the output scale is
-            fitted on the data's velocities in that frame. Like the prior it is not a submodule, and
+            fitted on the data's velocities in that frame. A frame whose ``kept_coordinates`` is not
+            ``None`` (``RigidBodyFrame(..., invariant=True)``) narrows the networks' state input to
+            those coordinates beside its features, and one whose ``isotropic_blocks`` is not ``None``
+            makes the diffusion the mean over each of those blocks (the same in every direction of it). Like the prior it is not a submodule, and
             a loaded model needs the same frame. ``None``: the state's coordinates. Default ``None``.
 
     Example:
@@ -181,6 +184,24 @@ class NeuralSDE(nn.Module):
                 f"sbrl.envs.rigid_body.RigidBodyFrame) or be None, got {type(frame).__name__}."
             )
         self.frame = frame
+        kept = None if frame is None else getattr(frame, "kept_coordinates", None)
+        if kept is not None:
+            kept = tuple(int(i) for i in kept)
+            if not kept or any(not 0 <= i < state_dim for i in kept) or len(set(kept)) != len(kept):
+                raise ValueError(f"the frame's kept_coordinates {kept} must be distinct state coordinates in [0, {state_dim}).")
+            if angles:
+                raise ValueError(f"angles={tuple(angles)} and a frame that keeps only {kept} of the state do not combine; drop one of them.")
+        self._kept = kept
+        # the diffusion's block mean (identity outside the frame's isotropic blocks); not persistent, like the mask
+        blocks = None if frame is None else getattr(frame, "isotropic_blocks", None)
+        average = torch.eye(state_dim)
+        for block in blocks or ():
+            block = list(block)
+            if any(not 0 <= i < state_dim for i in block):
+                raise ValueError(f"the frame's isotropic block {block} must hold state coordinates in [0, {state_dim}).")
+            rows = torch.tensor(block)
+            average[rows[:, None], rows] = 1.0 / len(block)
+        self.register_buffer("_diffusion_average", average if blocks else None, persistent=False)
         if drift_prior is not None and not callable(drift_prior):
             raise TypeError(f"drift_prior must be a callable state -> drift (a system's kinematics) or None, got {type(drift_prior).__name__}.")
         self.drift_prior = drift_prior
@@ -199,7 +220,9 @@ class NeuralSDE(nn.Module):
         # not persistent: the constructor sets it, so checkpoints keep their keys
         self.register_buffer("_angle_mask", mask, persistent=False)
         # what the networks read of the state
-        self.state_features = state_dim + len(self.angles) + (0 if frame is None else int(frame.out_features))
+        self.state_features = (
+            (state_dim + len(self.angles) if kept is None else len(kept)) + (0 if frame is None else int(frame.out_features))
+        )
         self.state_norm = Normalizer(state_dim)
         self.action_norm = Normalizer(action_dim)
         self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
@@ -306,7 +329,9 @@ class NeuralSDE(nn.Module):
         shift = (self.state_norm.mean - old_mean) / old_scale
         # the angles' inputs are sin and cos of the raw angle, which no normalisation touches
         ratio, shift = torch.where(self._angle_mask, 1.0, ratio), torch.where(self._angle_mask, 0.0, shift)
-        d = self.state_dim
+        if self._kept is not None:                                     # the input's first columns are the kept coordinates
+            ratio, shift = ratio[list(self._kept)], shift[list(self._kept)]
+        d = ratio.shape[0]
         for layer in self._state_input_layers():
             weight, bias = layer.weight, layer.bias
             if weight.dim() == 2:                                      # nn.Linear: y = W x + b, W (out, in)
@@ -335,7 +360,7 @@ class NeuralSDE(nn.Module):
         return torch.maximum(torch.minimum(state, self.clamp_high), self.clamp_low)
 
     def _state_input(self, state: torch.Tensor) -> torch.Tensor:
-        """What the networks read of ``state``: the clamped normalised state, the angles as ``sin`` there and ``cos`` appended, then the frame's features."""
+        """What the networks read of ``state``: the clamped normalised state (only the frame's kept coordinates, where it keeps some), the angles as ``sin`` there and ``cos`` appended, then the frame's features."""
         clamped = self._clamped(state)
         s = self.state_norm(clamped)
         if self.input_clip is not None:
@@ -344,6 +369,8 @@ class NeuralSDE(nn.Module):
             s = torch.cat((torch.where(self._angle_mask, torch.sin(state), s), torch.cos(state[..., list(self.angles)])), dim=-1)
         if self.frame is None:
             return s
+        if self._kept is not None:
+            s = s[..., list(self._kept)]
         extra = self.frame.features(clamped)
         if self.input_clip is not None:
             extra = extra.clamp(-self.input_clip, self.input_clip)
@@ -379,7 +406,11 @@ class NeuralSDE(nn.Module):
         if self.deterministic:
             return torch.zeros_like(state)
         raw = self.diffusion_net(self._state_input(state))
-        return self.diffusion_floor + self.diffusion_scale * F.softplus(raw)
+        return self._isotropic(self.diffusion_floor + self.diffusion_scale * F.softplus(raw))
+
+    def _isotropic(self, sigma: torch.Tensor) -> torch.Tensor:
+        """``sigma`` averaged over each of the frame's isotropic blocks (itself without them)."""
+        return sigma if self._diffusion_average is None else sigma @ self._diffusion_average
 
     def transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean ``s + f dt`` and std ``g sqrt(dt)`` of one Euler–Maruyama step (its exact density)."""
