@@ -25,7 +25,8 @@ exactly as the loop does (``SoftBarrierStepper.heldout_scores``). Two ways to fi
 or ``all``; several names run side by side on the same data and seeds (``--frames body invariant``). Nothing of the run is written.
 
 It prints, per batch, frame and seed, the gap to the true density on the noisy coordinates (nats,
-with its standard error clustered by episode), the NLL and its noise-free coordinates' share, the fit's steps and the run's own logged gap
+with its standard error clustered by episode), the NLL, its noise-free coordinates' share and of that the
+attitude's (q) and the rates' (w), the fit's steps and the run's own logged gap
 at that batch, then the rises of each warm series, with torch.get_num_threads(). No real env step is
 taken: the batches are the run's.
 """
@@ -85,8 +86,8 @@ def main() -> None:
     print(f"{args.run_dir}: {cfg.env.real.name}, seed {cfg.seed}; {available} batches of {frames:,} real transitions; "
           f"{args.fit} fits ({'at most ' + str(args.steps) + ' steps' if args.fit == 'scratch' else 'the loop' + chr(39) + 's'}), "
           f"seeds {args.seeds}, overrides {args.override}; torch threads {torch.get_num_threads()}")
-    print("| batch k | frame | fit seed | gap to the true density | its standard error | NLL | NLL, noise-free coordinates | fit steps | the run's logged gap |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| batch k | frame | fit seed | gap to the true density | its standard error | NLL | NLL, noise-free coordinates | of it q | of it w | fit steps | the run's logged gap |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
 
     def reference(k: int) -> str:
         index = k - first + 1                                  # the log's entry 1 is the first iteration after the first
@@ -114,13 +115,15 @@ def main() -> None:
                         stepper.replay_buffer.extend(data[: k * frames])
                         torch.manual_seed(seed * 100_003 + k)
                         fit = stepper.fit_model(args.steps, int(cfg.algo.loop.model_batch_size), lr=float(cfg.algo.loop.model_lr))
-                    score = stepper.heldout_scores(batch.reshape(envs, -1))
+                    score = stepper.heldout_scores(batch.reshape(envs, -1), coordinates=True)
+                    per = score["heldout_nll_coordinates"]
                     if args.fit == "warm":
                         buffer.extend(batch)
                         fit = stepper._fit_model(frames)
                     series.setdefault((frame, seed), []).append(score["heldout_nll_gap"])
                     print(f"| {k} | {frame} | {seed} | {score['heldout_nll_gap']:.3f} | {score['heldout_nll_gap_stderr']:.3f} "
-                          f"| {score['heldout_nll']:.2f} | {score['heldout_nll_noise_free']:.2f} | {len(fit.nll)} | {reference(k)} |", flush=True)
+                          f"| {score['heldout_nll']:.2f} | {score['heldout_nll_noise_free']:.2f} | {sum(per[6:10]):.2f} | {sum(per[10:13]):.2f} "
+                          f"| {len(fit.nll)} | {reference(k)} |", flush=True)
     if args.fit == "warm":
         for (frame, seed), gaps in series.items():
             up = rises(gaps)

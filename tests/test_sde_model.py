@@ -650,6 +650,8 @@ def test_the_newest_batch_score_carries_its_standard_error_over_episodes():
         per_transition = loss.nll(batch)                                         # (episodes, steps)
     episode_means = per_transition.mean(-1)
     assert mean == pytest.approx(float(per_transition.mean()), rel=1e-5)
+    per_coordinate = stepper.heldout_scores(batch, coordinates=True)["heldout_nll_coordinates"]
+    assert len(per_coordinate) == real.system.state_dim and sum(per_coordinate) == pytest.approx(mean, rel=1e-5)
     # equal episode lengths: the clustered error is the episode means' spread over sqrt(episodes)
     assert stderr == pytest.approx(float(episode_means.std() / math.sqrt(6)), rel=1e-4)
     assert stderr != pytest.approx(float(per_transition.std() / math.sqrt(60)), rel=1e-2)

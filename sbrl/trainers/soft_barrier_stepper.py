@@ -374,7 +374,7 @@ class SoftBarrierStepper(OptimizationStepper):
         return self.heldout_scores(batch)["heldout_nll" + ("_mixture" if mixture else "")]
 
     @torch.no_grad()
-    def heldout_scores(self, batch: TensorDictBase | None) -> dict[str, float]:
+    def heldout_scores(self, batch: TensorDictBase | None, coordinates: bool = False) -> dict[str, float]:
         """:meth:`heldout_nll` both ways from one pass over the batch, their standard error, and with ``true_system`` the NLL's parts.
 
         Returns, keyed as the loop logs them under ``model/``:
@@ -395,12 +395,16 @@ class SoftBarrierStepper(OptimizationStepper):
           coordinates without noise (rocket's and the quadrotor's attitude and rates, cartpole's
           velocities) the true density is a point, so there the NLL has no floor and keeps
           falling as the predicted std shrinks with the fit's error (logged ``NaN`` without noise-free coordinates).
+        * With ``coordinates=True`` (not logged), ``heldout_nll_coordinates``: ``heldout_nll`` per state
+          coordinate, a list that sums to it (``None`` where the others are NaN).
 
         All are NaN before the first fit or without a batch.
         """
         out = {"heldout_nll": math.nan, "heldout_nll_mixture": math.nan, "heldout_nll_stderr": math.nan}
         if self.true_system is not None:
             out.update(heldout_nll_gap=math.nan, heldout_nll_gap_stderr=math.nan, heldout_nll_noise_free=math.nan)
+        if coordinates:
+            out["heldout_nll_coordinates"] = None
         if batch is None or not bool(self.model_loss.sde.normalization_fitted):
             return out
         flat, region = batch.reshape(-1), self.model_region()
@@ -417,6 +421,8 @@ class SoftBarrierStepper(OptimizationStepper):
         members = per_coordinate.sum(-1)
         out.update(heldout_nll=float(members.mean()), heldout_nll_mixture=float(mixture_nll(members).mean()),
                    heldout_nll_stderr=clustered_mean_stderr(members.mean(0), episode))
+        if coordinates:
+            out["heldout_nll_coordinates"] = per_coordinate.reshape(-1, per_coordinate.shape[-1]).mean(0).tolist()
         if self.true_system is not None:
             get, on = self.model_loss.get_input, self.true_system.noise_std.device
             gap = self.true_system.nll_gap(per_coordinate.mean(0).to(on), *(get(flat, k).to(on) for k in ("observation", "action", "next_observation")))
