@@ -105,8 +105,9 @@ class RigidBodyFrame:
     kinematics ``1/2 q (x) (0, w)`` and the renormalisation after an Euler step are ``q (x)`` a
     function of ``w`` alone, so the drift is equivariant under those moves. So that the transition
     density is too, the diagonal diffusion is one value per turning block (:attr:`isotropic_blocks`:
-    position, velocity, quaternion), as the rocket's and the quadrotor's noise is. What the model learns at one place and heading then holds at every
-    other, where a moving policy arrives.
+    position, velocity, quaternion), as the rocket's and the quadrotor's noise is (a body with
+    noise of another shape per axis would need ``invariant=False``). What the model learns at one
+    place and heading then holds at every other, where a moving policy arrives.
 
     Args:
         down: gravity's direction in the inertial frame, 3 entries (normalised here).

@@ -110,8 +110,9 @@ class ControlSystem(nn.Module):
 
         An object with ``out_features`` (int), ``features(state)`` (extra network inputs,
         ``(*batch, out_features)``), ``to_body(state, x)`` and ``to_world(state, x)`` (a drift-shaped
-        ``(*batch, state_dim)`` vector into that frame and back) and ``kept_coordinates`` (the state
-        coordinates the networks still read, ``None`` for all): :class:`~sbrl.modules.NeuralSDE`'s
+        ``(*batch, state_dim)`` vector into that frame and back), ``kept_coordinates`` (the state
+        coordinates the networks still read, ``None`` for all) and ``isotropic_blocks`` (coordinate
+        blocks whose diffusion is one value, ``None`` for none): :class:`~sbrl.modules.NeuralSDE`'s
         ``frame``. ``invariant``: the networks read only what the dynamics' symmetries leave
         unchanged. Like :meth:`kinematics` it may use the state's layout and definition only, no
         mass, force or coefficient. ``None`` here.

@@ -139,9 +139,10 @@ class NeuralSDE(nn.Module):
             drift in that frame, turned back by ``frame.to_world(s, .)``, and the output scale is
             fitted on the data's velocities in that frame. A frame whose ``kept_coordinates`` is not
             ``None`` (``RigidBodyFrame(..., invariant=True)``) narrows the networks' state input to
-            those coordinates beside its features, and one whose ``isotropic_blocks`` is not ``None``
-            makes the diffusion the mean over each of those blocks (the same in every direction of it). Like the prior it is not a submodule, and
-            a loaded model needs the same frame. ``None``: the state's coordinates. Default ``None``.
+            those coordinates beside its features, and one whose ``isotropic_blocks`` is not
+            ``None`` makes the diffusion the mean over each of those blocks (the same in every
+            direction of it). Like the prior it is not a submodule, and a loaded model needs the
+            same frame. ``None``: the state's coordinates. Default ``None``.
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
@@ -184,24 +185,6 @@ class NeuralSDE(nn.Module):
                 f"sbrl.envs.rigid_body.RigidBodyFrame) or be None, got {type(frame).__name__}."
             )
         self.frame = frame
-        kept = None if frame is None else getattr(frame, "kept_coordinates", None)
-        if kept is not None:
-            kept = tuple(int(i) for i in kept)
-            if not kept or any(not 0 <= i < state_dim for i in kept) or len(set(kept)) != len(kept):
-                raise ValueError(f"the frame's kept_coordinates {kept} must be distinct state coordinates in [0, {state_dim}).")
-            if angles:
-                raise ValueError(f"angles={tuple(angles)} and a frame that keeps only {kept} of the state do not combine; drop one of them.")
-        self._kept = kept
-        # the diffusion's block mean (identity outside the frame's isotropic blocks); not persistent, like the mask
-        blocks = None if frame is None else getattr(frame, "isotropic_blocks", None)
-        average = torch.eye(state_dim)
-        for block in blocks or ():
-            block = list(block)
-            if any(not 0 <= i < state_dim for i in block):
-                raise ValueError(f"the frame's isotropic block {block} must hold state coordinates in [0, {state_dim}).")
-            rows = torch.tensor(block)
-            average[rows[:, None], rows] = 1.0 / len(block)
-        self.register_buffer("_diffusion_average", average if blocks else None, persistent=False)
         if drift_prior is not None and not callable(drift_prior):
             raise TypeError(f"drift_prior must be a callable state -> drift (a system's kinematics) or None, got {type(drift_prior).__name__}.")
         self.drift_prior = drift_prior
@@ -215,6 +198,24 @@ class NeuralSDE(nn.Module):
         self.diffusion_floor = check_positive_float("diffusion_floor", diffusion_floor)
         self.deterministic = bool(deterministic)
         self.angles = check_angles(angles, state_dim)
+        kept = None if frame is None else getattr(frame, "kept_coordinates", None)
+        if kept is not None:
+            kept = tuple(int(i) for i in kept)
+            if not kept or any(not 0 <= i < state_dim for i in kept) or len(set(kept)) != len(kept):
+                raise ValueError(f"the frame's kept_coordinates {kept} must be distinct state coordinates in [0, {state_dim}).")
+            if self.angles:
+                raise ValueError(f"angles={self.angles} and a frame that keeps only {kept} of the state do not combine; drop one of them.")
+        self._kept = kept
+        # the diffusion's block mean (identity outside the frame's isotropic blocks); not persistent, like the mask
+        blocks = None if frame is None else getattr(frame, "isotropic_blocks", None)
+        average = torch.eye(state_dim)
+        for block in blocks or ():
+            block = list(block)
+            if any(not 0 <= i < state_dim for i in block):
+                raise ValueError(f"the frame's isotropic block {block} must hold state coordinates in [0, {state_dim}).")
+            rows = torch.tensor(block)
+            average[rows[:, None], rows] = 1.0 / len(block)
+        self.register_buffer("_diffusion_average", average if blocks else None, persistent=False)
         mask = torch.zeros(state_dim, dtype=torch.bool)
         mask[list(self.angles)] = True
         # not persistent: the constructor sets it, so checkpoints keep their keys
