@@ -81,7 +81,7 @@ def main() -> None:
         parser.error(f"--batches {bad} are out of range: the run holds batches 0..{available - 1}, and the first "
                      f"scored batch is {low} ({args.fit} fits).")
     batches = list(range(first, max(args.batches) + 1)) if args.fit == "warm" else args.batches
-    frame_keys = ("algo.networks.model_body_frame=", "algo.networks.model_frame_invariant=")
+    frame_keys = tuple({o.split("=")[0] + "=" for frame in FRAME_OVERRIDES.values() for o in frame})
     kept = [o for o in overrides if not o.startswith(frame_keys)] + list(args.override)
     print(f"{args.run_dir}: {cfg.env.real.name}, seed {cfg.seed}; {available} batches of {frames:,} real transitions; "
           f"{args.fit} fits ({'at most ' + str(args.steps) + ' steps' if args.fit == 'scratch' else 'the loop' + chr(39) + 's'}), "

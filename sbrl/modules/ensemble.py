@@ -8,7 +8,6 @@ from collections.abc import Iterator
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from sbrl._validation import check_positive_int
 from sbrl.modules.neural_sde import NeuralSDE
@@ -113,8 +112,7 @@ class NeuralSDEEnsemble(NeuralSDE):
         """Every member's ``g(s)``, ``(E, *batch, state_dim)``."""
         if self.deterministic:
             return torch.zeros(self.members, *state.shape, device=state.device, dtype=state.dtype)
-        raw = self.diffusion_net(self._stacked(self._state_input(state)))
-        return self._isotropic(self.diffusion_floor + self.diffusion_scale * F.softplus(raw)).reshape(self.members, *state.shape)
+        return self._diffusion_of(self.diffusion_net(self._stacked(self._state_input(state)))).reshape(self.members, *state.shape)
 
     def member_transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member's Euler step Gaussian: means and stds ``(E, *batch, state_dim)``."""

@@ -406,11 +406,11 @@ class NeuralSDE(nn.Module):
         """``g(s) > 0`` (zeros in deterministic mode), shape ``(*batch, state_dim)``."""
         if self.deterministic:
             return torch.zeros_like(state)
-        raw = self.diffusion_net(self._state_input(state))
-        return self._isotropic(self.diffusion_floor + self.diffusion_scale * F.softplus(raw))
+        return self._diffusion_of(self.diffusion_net(self._state_input(state)))
 
-    def _isotropic(self, sigma: torch.Tensor) -> torch.Tensor:
-        """``sigma`` averaged over each of the frame's isotropic blocks (itself without them)."""
+    def _diffusion_of(self, raw: torch.Tensor) -> torch.Tensor:
+        """The diffusion from the network's output ``raw``: ``floor + scale * softplus(raw)``, averaged over each of the frame's isotropic blocks."""
+        sigma = self.diffusion_floor + self.diffusion_scale * F.softplus(raw)
         return sigma if self._diffusion_average is None else sigma @ self._diffusion_average
 
     def transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
