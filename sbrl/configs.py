@@ -184,6 +184,10 @@ class SoftBarrierNetworks:
     # gravity, not the position or the attitude, and the quaternion's drift is written in the body frame too
     # (RigidBodyFrame's invariant): the model is the same at every place and heading about gravity's axis
     model_frame_invariant: bool = False
+    # true (with model_frame_invariant): the system's forces come from actuators fixed to the body, without drag
+    # (RigidBodyFrame's body_fixed_actuators): the drift network writes only the attitude's and the rates' drift and
+    # reads only the rates (and the action); the position's and the velocity's drift are the linear path's alone
+    model_body_fixed_actuators: bool = False
     barrier_hidden: int = 64
     barrier_depth: int = 3
     barrier_pin_unsafe: bool = False  # True: B = 1 on Su by construction (lam_u = 1), see SoftBarrier

@@ -144,12 +144,14 @@ def test_the_networks_drift_is_in_the_frame_and_the_ensemble_and_the_refit_keep_
         assert torch.allclose(sde.drift(s, a), drift, atol=1e-4)
 
 
-def fitted_rocket_model(system, train, frame):
-    """The known answers' model: one network of width 64 with the kinematics prior and ``frame``, 300 Adam steps on ``train`` (seed 0)."""
+def fitted_rocket_model(system, train, frame, least_squares=False):
+    """The known answers' model: one network of width 64 with the kinematics prior and ``frame``, 300 Adam steps on ``train`` (seed 0), after the linear path's least squares where asked."""
     torch.manual_seed(0)
     sde = NeuralSDE(13, 3, hidden=64, depth=2, drift_prior=system.kinematics, frame=frame)
-    sde.fit_normalization(train["observation"], train["action"], train["next", "observation"], system.dt,
-                          state_box=system.safety_spec.state_box(), action_box=(system.action_low, system.action_high))
+    s, a, s2 = train["observation"], train["action"], train["next", "observation"]
+    sde.fit_normalization(s, a, s2, system.dt, state_box=system.safety_spec.state_box(), action_box=(system.action_low, system.action_high))
+    if least_squares:
+        sde.fit_linear_path(s, a, s2, system.dt)
     loss = SDEModelLoss(sde, dt=system.dt)
     optimizer = torch.optim.Adam(sde.parameters(), 1e-3)
     for _ in range(300):
@@ -206,6 +208,11 @@ def test_model_body_frame_reaches_the_model_and_a_system_without_one_is_rejected
     assert invariant.model_loss.sde.frame.kept_coordinates == (10, 11, 12) and not run.model_loss.sde.frame.invariant
     with pytest.raises(ValueError, match="model_frame_invariant=true needs algo.networks.model_body_frame=true"):
         check_train_config(train_config("env=rocket", "algo.networks.model_frame_invariant=true"))
+    actuators, _ = build_run(train_config("env=rocket", "algo.networks.model_body_frame=true", "algo.networks.model_frame_invariant=true",
+                                          "algo.networks.model_body_fixed_actuators=true", "algo.loop.model_linear_least_squares=true"), tmp_path / "e")
+    assert actuators.model_loss.sde.network_features == 3 and actuators.trainer.optimization_stepper.sizes.model_linear_least_squares
+    with pytest.raises(ValueError, match="model_body_fixed_actuators=true needs algo.networks.model_frame_invariant=true"):
+        check_train_config(train_config("env=rocket", "algo.networks.model_body_frame=true", "algo.networks.model_body_fixed_actuators=true"))
 
 
 def test_the_invariant_frame_fits_the_rocket_as_well_where_it_has_never_been():
@@ -237,3 +244,77 @@ def test_the_invariant_frame_fits_the_rocket_as_well_where_it_has_never_been():
     (body_near, body_far), (inv_near, inv_far) = scores["body"], scores["invariant"]
     assert abs(inv_far[0] - inv_near[0]) < 0.01 and abs(inv_far[1] - inv_near[1]) < 0.05, scores
     assert inv_far[0] < 0.3 * body_far[0] and inv_far[1] < body_far[1] - 10.0, scores
+
+
+def test_body_fixed_actuators_leave_the_position_and_velocity_to_the_linear_path_and_read_only_the_rates():
+    system = make_system("rocket")
+    frame = system.model_frame(invariant=True, body_fixed_actuators=True)
+    assert frame.network_coordinates == tuple(range(6, 13)) and system.model_frame(invariant=True).network_coordinates is None
+    data = transitions(system, 256, torch.Generator().manual_seed(3), 0.0, 1.0)
+    s, a, s2 = data["observation"], data["action"], data["next", "observation"]
+    for members in (1, 3):
+        kwargs = dict(hidden=16, depth=1, drift_prior=system.kinematics, frame=frame, input_clip=None)
+        sde = NeuralSDE(13, 3, **kwargs) if members == 1 else NeuralSDEEnsemble(13, 3, members=members, **kwargs)
+        sde.fit_normalization(s, a, s2, dt=system.dt)
+        assert sde.state_features == 9 and sde.network_features == 3
+        with torch.no_grad():
+            inputs = sde._inputs(s, a)
+            assert torch.equal(sde._network_share(*inputs)[..., :6], torch.zeros_like(sde._network_share(*inputs)[..., :6]))
+            # another velocity and tilt at the same rates: the rates' drift and the diffusion are unchanged
+            other = tilted_states(256, torch.Generator().manual_seed(4), 0.5, 1.5)
+            other[:, 10:] = s[:, 10:]
+            drift = sde.member_drift if members > 1 else sde.drift
+            assert torch.allclose(drift(other, a)[..., 10:], drift(s, a)[..., 10:], atol=1e-5)
+            assert torch.allclose(sde.diffusion(other), sde.diffusion(s), atol=1e-6)
+            f = sde.drift(s, a)
+            sde.refit_state_normalization(3 * s + 1)
+            assert torch.allclose(sde.drift(s, a), f, atol=1e-4)
+    with pytest.raises(ValueError, match="body_fixed_actuators=True needs invariant=True"):
+        system.model_frame(body_fixed_actuators=True)
+    with pytest.raises(TypeError, match="body_fixed_actuators=1 must be a bool"):
+        RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant=True, body_fixed_actuators=1)
+
+
+def test_fit_linear_path_solves_an_affine_drift_exactly_for_every_member_and_rejects_an_unfitted_model():
+    torch.manual_seed(0)
+    s, a = torch.randn(512, 3), torch.randn(512, 2)
+    s2 = s + 0.1 * (s @ torch.randn(3, 3) + a @ torch.randn(2, 3) + torch.tensor([1.0, -2.0, 0.5]))
+    for sde in (NeuralSDE(3, 2, hidden=8, depth=1), NeuralSDEEnsemble(3, 2, members=3, hidden=8, depth=1)):
+        with pytest.raises(RuntimeError, match="fit_linear_path needs a fitted normalisation"):
+            sde.fit_linear_path(s, a, s2, dt=0.1)
+        sde.fit_normalization(s, a, s2, dt=0.1)
+        with torch.no_grad():
+            for layer in (sde.drift_net[-1],):
+                layer.weight.zero_()
+                layer.bias.zero_()
+            before = (s + 0.1 * sde.drift(s, a) - s2).abs().max()
+            sde.fit_linear_path(s, a, s2, dt=0.1)
+            members = sde.member_drift(s, a) if isinstance(sde, NeuralSDEEnsemble) else sde.drift(s, a)[None]
+        assert before > 0.1 and float((s + 0.1 * members - s2).abs().max()) < 1e-4
+    with pytest.raises(ValueError, match="dt"):
+        sde.fit_linear_path(s, a, s2, dt=0.0)
+
+
+def test_least_squares_and_body_fixed_actuators_fit_the_rocket_where_its_tilt_is_new():
+    """Known answer: trained at tilts up to 0.5 rad, scored at 0.5-1.2 rad (the same networks, 300 steps).
+
+    The gap to the true density (r and v) on fresh transitions. Measured on seeds 0-2: the
+    invariant frame by gradient steps alone 0.85-0.93 nats at the training tilts and 11.9-14.5 at
+    the new ones; with the linear path's least squares first 0.09-0.14 and 0.49-0.56; with
+    body_fixed_actuators as well 0.032-0.038 and 0.11-0.13.
+    """
+    system = make_system("rocket")
+    generator = torch.Generator().manual_seed(0)
+    train = transitions(system, 4096, generator, 0.0, 0.5)
+    tests = [transitions(system, 1024, generator, 0.0, 0.5), transitions(system, 1024, generator, 0.5, 1.2)]
+    gaps = {}
+    invariant, actuators = system.model_frame(invariant=True), system.model_frame(invariant=True, body_fixed_actuators=True)
+    for name, frame, least_squares in (("gradient", invariant, False), ("least_squares", invariant, True), ("actuators", actuators, True)):
+        loss = fitted_rocket_model(system, train, frame, least_squares)
+        with torch.no_grad():
+            gaps[name] = [
+                float(system.nll_gap(loss.member_nll(d, coordinates=True).mean(0), d["observation"], d["action"], d["next", "observation"]).sum(-1).mean())
+                for d in tests
+            ]
+    assert gaps["least_squares"][1] < 0.1 * gaps["gradient"][1], gaps
+    assert gaps["actuators"][0] < 0.1 and gaps["actuators"][1] < 0.25 and gaps["actuators"][1] < 0.5 * gaps["least_squares"][1], gaps

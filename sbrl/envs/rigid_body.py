@@ -109,11 +109,25 @@ class RigidBodyFrame:
     noise of another shape per axis would need ``invariant=False``). What the model learns at one
     place and heading then holds at every other, where a moving policy arrives.
 
+    With ``body_fixed_actuators=True`` as well, the frame also states how a body whose actuators are
+    fixed to it moves in a uniform field without drag: the body-frame force is an affine function
+    of the action (``R(q)^T v_dot = F(a) / m + R(q)^T g``, affine in the action and the gravity
+    feature) and the torque a function of the action and the rates (``w_dot = J^-1 (M(a) - w x J w)``).
+    So only the attitude's and the rates' drift need the drift network, and it reads only ``w``
+    and the action (:attr:`network_coordinates`); the position's and the velocity's drift are the
+    model's linear path on its inputs alone. The diffusion network reads only ``w`` too: noise that
+    such a body meets (gusts, thrust noise) does not change with where it is, how it is tilted or
+    how fast it goes. A rate's drift then cannot change with the velocity or the attitude, nor a
+    velocity's drift or the noise bend where the data ends. The rocket and the quadrotor are such
+    bodies; one with drag or with forces that depend on the rates would need it ``False``.
+
     Args:
         down: gravity's direction in the inertial frame, 3 entries (normalised here).
         velocity_scale (float): the velocity feature is ``R(q)^T v / velocity_scale`` (S's half-width of v).
         invariant (bool): the networks read only ``w`` and the features (see above). Default ``False``:
             they read the whole state beside the features, and the quaternion block is not turned.
+        body_fixed_actuators (bool): with ``invariant``, the drift network writes only the attitude's
+            and the rates' drift and reads only ``w`` and the action (see above). Default ``False``.
 
     Example:
         >>> frame = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0)
@@ -126,11 +140,13 @@ class RigidBodyFrame:
         >>> invariant = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant=True)
         >>> invariant.kept_coordinates, torch.allclose(invariant.to_world(s, invariant.to_body(s, x)), x)
         ((10, 11, 12), True)
+        >>> RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant=True, body_fixed_actuators=True).network_coordinates
+        (6, 7, 8, 9, 10, 11, 12)
     """
 
     out_features = 6
 
-    def __init__(self, down, velocity_scale: float, invariant: bool = False):
+    def __init__(self, down, velocity_scale: float, invariant: bool = False, body_fixed_actuators: bool = False):
         down = torch.as_tensor(down, dtype=torch.float32).reshape(-1)
         if down.shape != (3,) or not bool(torch.isfinite(down).all()) or float(down.norm()) == 0.0:
             raise ValueError(f"down={down.tolist()!r} must be a finite, nonzero 3-vector (gravity's direction).")
@@ -138,6 +154,13 @@ class RigidBodyFrame:
             raise ValueError(f"velocity_scale={velocity_scale!r} must be > 0 (S's half-width of the velocity).")
         if not isinstance(invariant, bool):
             raise TypeError(f"invariant={invariant!r} must be a bool.")
+        if not isinstance(body_fixed_actuators, bool):
+            raise TypeError(f"body_fixed_actuators={body_fixed_actuators!r} must be a bool.")
+        if body_fixed_actuators and not invariant:
+            raise ValueError(
+                "body_fixed_actuators=True needs invariant=True (the drift network then reads the body rates alone, "
+                "which only the invariant frame keeps apart); set both, or neither."
+            )
         self.down = down / down.norm()
         self.velocity_scale = float(velocity_scale)
         self.invariant = invariant
@@ -145,6 +168,9 @@ class RigidBodyFrame:
         self.kept_coordinates = (10, 11, 12) if invariant else None
         # the blocks that turn with the body, whose diffusion must then be the same in each direction
         self.isotropic_blocks = ((0, 1, 2), (3, 4, 5), (6, 7, 8, 9)) if invariant else None
+        self.body_fixed_actuators = body_fixed_actuators
+        # the drift coordinates the drift network writes, reading only the kept coordinates (None: all, reading everything)
+        self.network_coordinates = tuple(range(6, 13)) if body_fixed_actuators else None
 
     def _rotated(self, q: torch.Tensor, x: torch.Tensor, inverse: bool) -> torch.Tensor:
         q = q.expand(*x.shape[:-1], 4)
@@ -260,9 +286,9 @@ class RigidBodySystem(ControlSystem):
     def project(self, state):
         return normalize_quaternion(state)
 
-    def model_frame(self, invariant: bool = False) -> RigidBodyFrame:
-        """The body frame (:class:`RigidBodyFrame`, ``invariant`` passed on), the velocity feature scaled by S's half-width of v (10)."""
-        return RigidBodyFrame(self.gravity, velocity_scale=10.0, invariant=invariant)
+    def model_frame(self, invariant: bool = False, body_fixed_actuators: bool = False) -> RigidBodyFrame:
+        """The body frame (:class:`RigidBodyFrame`, ``invariant`` and ``body_fixed_actuators`` passed on), the velocity feature scaled by S's half-width of v (10)."""
+        return RigidBodyFrame(self.gravity, velocity_scale=10.0, invariant=invariant, body_fixed_actuators=body_fixed_actuators)
 
     def kinematics(self, state):
         """``(v, 0, 1/2 q (x) (0, w), 0)``: the position moves with the velocity, the attitude with the rates.

@@ -105,16 +105,18 @@ class ControlSystem(nn.Module):
         """
         return None
 
-    def model_frame(self, invariant: bool = False):
+    def model_frame(self, invariant: bool = False, body_fixed_actuators: bool = False):
         """The frame a learned model's drift is best written in, or ``None`` (the state's own coordinates).
 
         An object with ``out_features`` (int), ``features(state)`` (extra network inputs,
         ``(*batch, out_features)``), ``to_body(state, x)`` and ``to_world(state, x)`` (a drift-shaped
         ``(*batch, state_dim)`` vector into that frame and back), ``kept_coordinates`` (the state
         coordinates the networks still read, ``None`` for all) and ``isotropic_blocks`` (coordinate
-        blocks whose diffusion is one value, ``None`` for none): :class:`~sbrl.modules.NeuralSDE`'s
-        ``frame``. ``invariant``: the networks read only what the dynamics' symmetries leave
-        unchanged. Like :meth:`kinematics` it may use the state's layout and definition only, no
+        blocks whose diffusion is one value, ``None`` for none) and ``network_coordinates`` (the drift
+        coordinates the drift network writes, reading only the kept coordinates; ``None`` for all):
+        :class:`~sbrl.modules.NeuralSDE`'s ``frame``. ``invariant``: the networks read only what the
+        dynamics' symmetries leave unchanged; ``body_fixed_actuators``: the system's forces come from
+        actuators fixed to the body, so the drift network is needed only where the torque acts. Like :meth:`kinematics` it may use the state's layout and definition only, no
         mass, force or coefficient. ``None`` here.
         """
         return None

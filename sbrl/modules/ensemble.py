@@ -82,11 +82,11 @@ class NeuralSDEEnsemble(NeuralSDE):
         activation = kwargs.get("activation", nn.SiLU)
         out = state_dim * (1 + action_dim) if self.control_affine else state_dim
         features = self.state_features
-        drift_in = features if self.control_affine else features + action_dim
+        drift_in = self.network_features if self.control_affine else self.network_features + action_dim
         self.drift_net = ensemble_mlp(members, drift_in, out, hidden, depth, activation)
         self.drift_skip = EnsembleLinear(members, features + action_dim, state_dim)
         self.diffusion_net = ensemble_mlp(
-            members, features, state_dim, kwargs.get("diffusion_hidden", 64), kwargs.get("diffusion_depth", 2), activation
+            members, self.network_features, state_dim, kwargs.get("diffusion_hidden", 64), kwargs.get("diffusion_depth", 2), activation
         )
         self._index: torch.Tensor | None = None
 
@@ -95,24 +95,22 @@ class NeuralSDEEnsemble(NeuralSDE):
         """``(*batch, k)`` -> ``(E, N, k)``: every member sees every state."""
         return x.reshape(1, -1, x.shape[-1]).expand(self.members, -1, -1)
 
+    def _inputs(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The networks' inputs, stacked for every member: ``(E, N, k)`` each."""
+        s, a = super()._inputs(state, action)
+        return self._stacked(s), self._stacked(a.expand(*state.shape[:-1], -1))
+
     def member_drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Every member's ``f(s, a)``, ``(E, *batch, state_dim)``."""
         batch = state.shape[:-1]
-        s, a = self._stacked(self._state_input(state)), self._stacked(self.action_norm(action).expand(*batch, -1))
-        x = torch.cat((s, a), dim=-1)
-        if self.control_affine:
-            out = self.drift_net(s)
-            f0, gain = out[..., : self.state_dim], out[..., self.state_dim :]
-            raw = f0 + (gain.unflatten(-1, (self.state_dim, self.action_dim)) @ a.unsqueeze(-1)).squeeze(-1)
-        else:
-            raw = self.drift_net(x)
-        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw + self.drift_skip(x)).reshape(self.members, *batch, self.state_dim))
+        raw = self._network_drift(*self._inputs(state, action))
+        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw).reshape(self.members, *batch, self.state_dim))
 
     def member_diffusion(self, state: torch.Tensor) -> torch.Tensor:
         """Every member's ``g(s)``, ``(E, *batch, state_dim)``."""
         if self.deterministic:
             return torch.zeros(self.members, *state.shape, device=state.device, dtype=state.dtype)
-        return self._diffusion_of(self.diffusion_net(self._stacked(self._state_input(state)))).reshape(self.members, *state.shape)
+        return self._diffusion_of(self.diffusion_net(self._stacked(self._state_input(state)[..., : self.network_features]))).reshape(self.members, *state.shape)
 
     def member_transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member's Euler step Gaussian: means and stds ``(E, *batch, state_dim)``."""

@@ -141,8 +141,11 @@ class NeuralSDE(nn.Module):
             ``None`` (``RigidBodyFrame(..., invariant=True)``) narrows the networks' state input to
             those coordinates beside its features, and one whose ``isotropic_blocks`` is not
             ``None`` makes the diffusion the mean over each of those blocks (the same in every
-            direction of it). Like the prior it is not a submodule, and a loaded model needs the
-            same frame. ``None``: the state's coordinates. Default ``None``.
+            direction of it). One whose ``network_coordinates`` is not ``None``
+            (``RigidBodyFrame(..., body_fixed_actuators=True)``) leaves the other coordinates' drift
+            to the linear skip path alone: the drift network writes only those coordinates, and it
+            and the diffusion network read only the kept ones (the drift network also the action). Like the prior it is not a submodule, and a loaded
+            model needs the same frame. ``None``: the state's coordinates. Default ``None``.
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
@@ -206,6 +209,19 @@ class NeuralSDE(nn.Module):
             if self.angles:
                 raise ValueError(f"angles={self.angles} and a frame that keeps only {kept} of the state do not combine; drop one of them.")
         self._kept = kept
+        network = None if frame is None else getattr(frame, "network_coordinates", None)
+        if network is not None:
+            network = tuple(int(i) for i in network)
+            if kept is None:
+                raise ValueError(f"the frame's network_coordinates {network} need kept_coordinates (the drift network reads only those).")
+            if not network or any(not 0 <= i < state_dim for i in network) or len(set(network)) != len(network):
+                raise ValueError(f"the frame's network_coordinates {network} must be distinct state coordinates in [0, {state_dim}).")
+        # the drift network's output mask (None: it writes every coordinate); not persistent, like the others
+        written = None
+        if network is not None:
+            written = torch.zeros(state_dim)
+            written[list(network)] = 1.0
+        self.register_buffer("_network_mask", written, persistent=False)
         # the diffusion's block mean (identity outside the frame's isotropic blocks); not persistent, like the mask
         blocks = None if frame is None else getattr(frame, "isotropic_blocks", None)
         average = torch.eye(state_dim)
@@ -224,6 +240,8 @@ class NeuralSDE(nn.Module):
         self.state_features = (
             (state_dim + len(self.angles) if kept is None else len(kept)) + (0 if frame is None else int(frame.out_features))
         )
+        # what the drift and diffusion networks read of that: the kept coordinates alone where the drift network writes only some
+        self.network_features = self.state_features if network is None else len(kept)
         self.state_norm = Normalizer(state_dim)
         self.action_norm = Normalizer(action_dim)
         self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
@@ -236,14 +254,14 @@ class NeuralSDE(nn.Module):
         if self.control_affine:
             # f(s, a) = f0(s) + G(s) a: one MLP of s gives f0 and the d x m input matrix G.
             self.drift_net = MLP(
-                in_features=self.state_features,
+                in_features=self.network_features,
                 out_features=state_dim * (1 + action_dim),
                 num_cells=[hidden] * depth,
                 activation_class=activation,
             )
         else:
             self.drift_net = MLP(
-                in_features=self.state_features + action_dim,
+                in_features=self.network_features + action_dim,
                 out_features=state_dim,
                 num_cells=[hidden] * depth,
                 activation_class=activation,
@@ -252,7 +270,7 @@ class NeuralSDE(nn.Module):
         # then fitted exactly instead of approximated by the MLP.
         self.drift_skip = nn.Linear(self.state_features + action_dim, state_dim)
         self.diffusion_net = MLP(
-            in_features=self.state_features,
+            in_features=self.network_features,
             out_features=state_dim,
             num_cells=[diffusion_hidden] * diffusion_depth,
             activation_class=activation,
@@ -389,24 +407,94 @@ class NeuralSDE(nn.Module):
         """The drift prior at the raw ``state`` (0 without one)."""
         return 0.0 if self.drift_prior is None else self.drift_prior(state)
 
+    def _inputs(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The networks' inputs: the state input (:meth:`_state_input`) and the normalised action."""
+        return self._state_input(state), self.action_norm(action)
+
+    def _network_drift(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """The networks' normalised drift from the state input ``s`` and the normalised action ``a``: the drift network's share plus the linear skip path.
+
+        Where the drift network writes only some coordinates, the skip path's rows of those read
+        only what the network reads (and the action): its other inputs are zeroed there.
+        """
+        skip = self.drift_skip(torch.cat((s, a), dim=-1))
+        if self._network_mask is not None:
+            read = torch.cat((s[..., : self.network_features], torch.zeros_like(s[..., self.network_features :]), a), dim=-1)
+            skip = torch.where(self._network_mask.bool(), self.drift_skip(read), skip)
+        return self._network_share(s, a) + skip
+
+    def _network_share(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """The drift network's share of the normalised drift: only the coordinates it writes, from what it reads."""
+        read = s[..., : self.network_features]
+        if self.control_affine:
+            out = self.drift_net(read)
+            f0, gain = out[..., : self.state_dim], out[..., self.state_dim :]
+            raw = f0 + (gain.unflatten(-1, (self.state_dim, self.action_dim)) @ a.unsqueeze(-1)).squeeze(-1)
+        else:
+            raw = self.drift_net(torch.cat((read, a), dim=-1))
+        return raw if self._network_mask is None else raw * self._network_mask
+
     def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``f(s, a)``, shape ``(*batch, state_dim)``."""
-        s, a = self._state_input(state), self.action_norm(action)
-        x = torch.cat((s, a), dim=-1)
-        if self.control_affine:
-            out = self.drift_net(s)
-            f0, gain = out[..., : self.state_dim], out[..., self.state_dim :]
-            gain = gain.unflatten(-1, (self.state_dim, self.action_dim))
-            raw = f0 + (gain @ a.unsqueeze(-1)).squeeze(-1)
-        else:
-            raw = self.drift_net(x)
-        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw + self.drift_skip(x)))
+        raw = self._network_drift(*self._inputs(state, action))
+        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw))
+
+    @torch.no_grad()
+    def fit_linear_path(self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor, dt: float) -> None:
+        """Set the linear skip path to the least-squares fit of the transitions' velocities, given the drift network.
+
+        The target is what the drift prior leaves of ``(s' - s) / dt``, in the networks' frame and
+        normalised as the drift's output is; the skip path's weights and bias become the least-squares
+        solution for that target less the drift network's share (every member's own, in an
+        ensemble), so that the drift's mean squared error on the transitions is the smallest the
+        linear path can make it. Where a coordinate's drift is affine in the networks' inputs (the
+        velocity's in :class:`~sbrl.envs.rigid_body.RigidBodyFrame` with ``body_fixed_actuators``),
+        that is the exact answer at once, which gradient steps reach only slowly (a weight of a
+        few units at Adam's 1e-3 per step). Needs the normalisations (:meth:`fit_normalization`).
+        For a loop: :func:`~sbrl.trainers.fit_model`'s ``linear_least_squares``.
+
+        Example:
+            >>> sde = NeuralSDE(2, 1, hidden=8, depth=1)
+            >>> s, a = torch.randn(256, 2), torch.randn(256, 1)
+            >>> s2 = s + 0.1 * torch.cat((s[:, 1:], 3 * a - s[:, :1]), -1)      # a linear system
+            >>> sde.fit_normalization(s, a, s2, dt=0.1)
+            >>> with torch.no_grad():                                                # no network share
+            ...     _ = sde.drift_net[-1].weight.zero_(), sde.drift_net[-1].bias.zero_()
+            >>> sde.fit_linear_path(s, a, s2, dt=0.1)
+            >>> torch.allclose(s + 0.1 * sde.drift(s, a), s2, atol=1e-4)
+            True
+        """
+        dt = check_positive_float("dt", dt)
+        self._check(states, actions)
+        check_last_dim("next_states", next_states, self.state_dim)
+        check_finite("next_states", next_states)
+        if not bool(self.normalization_fitted):
+            raise RuntimeError("fit_linear_path needs a fitted normalisation: call fit_normalization first.")
+        states, actions, next_states = (x.reshape(-1, x.shape[-1]) for x in (states, actions, next_states))
+        target = self.velocity_norm.normalize(self._to_frame(states, (next_states - states - self._prior(states) * dt) / dt))
+        s, a = self._inputs(states, actions)
+        inputs = torch.cat((s, a, torch.ones_like(s[..., :1])), dim=-1).double()
+        rest = (target - self._network_share(s, a)).double()
+        solution = torch.linalg.lstsq(inputs, rest).solution
+        if self._network_mask is not None:                             # the network's coordinates: from what it reads alone
+            read = list(range(self.network_features)) + list(range(s.shape[-1], inputs.shape[-1]))
+            restricted = torch.zeros_like(solution)
+            restricted[..., read, :] = torch.linalg.lstsq(inputs[..., read], rest).solution
+            solution = torch.where(self._network_mask.bool(), restricted, solution)
+        solution = solution.to(target)
+        layer = self.drift_skip
+        if layer.weight.dim() == 2:                                    # nn.Linear: W (out, in)
+            layer.weight.copy_(solution[:-1].T)
+            layer.bias.copy_(solution[-1])
+        else:                                                          # EnsembleLinear: W (E, in, out), b (E, 1, out)
+            layer.weight.copy_(solution[:, :-1])
+            layer.bias.copy_(solution[:, -1:])
 
     def diffusion(self, state: torch.Tensor) -> torch.Tensor:
         """``g(s) > 0`` (zeros in deterministic mode), shape ``(*batch, state_dim)``."""
         if self.deterministic:
             return torch.zeros_like(state)
-        return self._diffusion_of(self.diffusion_net(self._state_input(state)))
+        return self._diffusion_of(self.diffusion_net(self._state_input(state)[..., : self.network_features]))
 
     def _diffusion_of(self, raw: torch.Tensor) -> torch.Tensor:
         """The diffusion from the network's output ``raw``: ``floor + scale * softplus(raw)``, averaged over each of the frame's isotropic blocks."""

@@ -132,6 +132,7 @@ def fit_model(
     recent: int = 0,
     recent_share: float = 0.0,
     average_decay: float = 0.0,
+    linear_least_squares: bool = False,
 ) -> FitResult:
     """Take ``steps`` gradient steps of ``loss`` (an :class:`SDEModelLoss`) on batches from ``buffer``.
 
@@ -173,6 +174,12 @@ def fit_model(
     that of the raw iterates, so the next fit goes on from the average. With early stopping, the
     average is what is measured on the held-out transitions and what is restored.
 
+    Least squares: with ``linear_least_squares``, before the first step the model's linear skip
+    path is set to the least-squares fit of the training transitions' velocities given its drift
+    network (:meth:`~sbrl.modules.NeuralSDE.fit_linear_path`), after the normalisations; the
+    gradient steps then go on from there. Where part of the drift is affine in the model's inputs,
+    that part is then exact from the first step, at every fit.
+
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
     would have stored the bad update.
@@ -195,6 +202,7 @@ def fit_model(
         heldout_share, patience, eval_every: early stopping (see above; share 0: none).
         recent, recent_share: recency (see above; share 0: uniform over the buffer).
         average_decay: the decay of the parameters' moving average (see above; 0: none, the last step's weights).
+        linear_least_squares: set the linear path by least squares before the steps (see above).
 
     Example:
         >>> from tensordict import TensorDict
@@ -246,6 +254,12 @@ def fit_model(
     elif refit_state_input:
         seen = buffer[:] if data is None else data if heldout is None else torch.cat([data, heldout])
         sde.refit_state_normalization(loss.get_input(seen, "observation"))
+    if linear_least_squares:
+        training: TensorDictBase = buffer[:] if data is None else data
+        sde.fit_linear_path(
+            loss.get_input(training, "observation"), loss.get_input(training, "action"),
+            loss.get_input(training, "next_observation"), loss.dt,
+        )
     if optimizer is None:
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
     result = FitResult()

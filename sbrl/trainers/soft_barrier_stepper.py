@@ -122,6 +122,10 @@ class PhaseSizes:
         policy_initial_share: share of the policy's start states drawn from S0 (1 without bootstrap).
         policy_replay_share: share drawn from the real states in the replay buffer; the rest are
             imagined states of the current policy (rollouts from S0 through the model).
+        model_linear_least_squares: before every fit, the model's linear path is set to the
+            least-squares fit of the replayed transitions given its drift network
+            (:func:`~sbrl.trainers.model_phase.fit_model`'s ``linear_least_squares``); ``False``,
+            the default: gradient steps alone.
         value_lr: Adam learning rate of the value (bootstrapped phase only).
     """
 
@@ -138,6 +142,7 @@ class PhaseSizes:
     model_recent_share: float = 0.0
     model_nll_beta: float = 0.0
     model_average_decay: float = 0.0
+    model_linear_least_squares: bool = False
     model_member_sampling: str = "trajectory"
     model_pessimistic: bool = False
     barrier_steps: int = 200
@@ -456,7 +461,7 @@ class SoftBarrierStepper(OptimizationStepper):
             action_box=(self.model_env.action_low, self.model_env.action_high) if known else None,
             clamp_box=region, refit_state_input=s.model_normalization == "data_each_iteration",
             heldout_share=s.model_heldout_share, patience=s.model_patience, average_decay=s.model_average_decay,
-            **kwargs,
+            linear_least_squares=s.model_linear_least_squares, **kwargs,
         )
 
     @torch.no_grad()

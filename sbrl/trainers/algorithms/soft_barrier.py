@@ -205,13 +205,18 @@ class SoftBarrierAlgorithm:
                 "(e.g. algo.policy.gamma=0.97), since the value of imagined rollouts carries no time-to-go."
             )
         for key, value in algo.networks.items():
-            if key not in ("barrier_pin_unsafe", "model_angle_features", "model_body_frame", "model_frame_invariant", "model_input_clip", "model_kinematics",
+            if key not in ("barrier_pin_unsafe", "model_angle_features", "model_body_fixed_actuators", "model_body_frame", "model_frame_invariant", "model_input_clip", "model_kinematics",
                            "model_project_likelihood", "policy_features", "policy_init"):
                 positive_int(f"algo.networks.{key}", value)
         if algo.networks.model_frame_invariant and not algo.networks.model_body_frame:
             raise ValueError(
                 "algo.networks.model_frame_invariant=true needs algo.networks.model_body_frame=true (the invariant inputs are the "
                 "body frame's); set both, or neither."
+            )
+        if algo.networks.model_body_fixed_actuators and not algo.networks.model_frame_invariant:
+            raise ValueError(
+                "algo.networks.model_body_fixed_actuators=true needs algo.networks.model_frame_invariant=true (and model_body_frame=true: "
+                "the drift network then reads the body rates alone, which only the invariant frame keeps apart); set them, or leave it false."
             )
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
@@ -280,7 +285,7 @@ class SoftBarrierAlgorithm:
                     )
                 sizes_of["angles"] = system.angle_coordinates
             if net.model_body_frame:
-                frame = system.model_frame(invariant=net.model_frame_invariant)
+                frame = system.model_frame(invariant=net.model_frame_invariant, body_fixed_actuators=net.model_body_fixed_actuators)
                 if frame is None:
                     raise ValueError(
                         f"algo.networks.model_body_frame=true, but the system {system.name!r} has no body frame "
