@@ -184,9 +184,10 @@ class SoftBarrierNetworks:
     # gravity, not the position or the attitude, and the quaternion's drift is written in the body frame too
     # (RigidBodyFrame's invariant): the model is the same at every place and heading about gravity's axis
     model_frame_invariant: bool = False
-    # true (with model_frame_invariant): the system's forces come from actuators fixed to the body, without drag
-    # (RigidBodyFrame's body_fixed_actuators): the drift network writes only the attitude's and the rates' drift and
-    # reads only the rates (and the action); the position's and the velocity's drift are the linear path's alone
+    # true (with model_frame_invariant, model_kinematics and model_project_likelihood): the system's force and torque come
+    # from actuators fixed to the body, affine in the action, without drag (RigidBodyFrame's body_fixed_actuators): the
+    # drift is linear in the action, the body-frame gravity and the rates' products (Euler's equations), with no drift
+    # network, and the noise the same everywhere; with algo.loop.model_linear_least_squares=true least squares solves it
     model_body_fixed_actuators: bool = False
     barrier_hidden: int = 64
     barrier_depth: int = 3

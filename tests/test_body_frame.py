@@ -144,21 +144,23 @@ def test_the_networks_drift_is_in_the_frame_and_the_ensemble_and_the_refit_keep_
         assert torch.allclose(sde.drift(s, a), drift, atol=1e-4)
 
 
-def fitted_rocket_model(system, train, frame, least_squares=False):
-    """The known answers' model: one network of width 64 with the kinematics prior and ``frame``, 300 Adam steps on ``train`` (seed 0), after the linear path's least squares where asked."""
+def fitted_rocket_model(system, train, frame, least_squares=False, project=False):
+    """The known answers' model: one network of width 64 with the kinematics prior and ``frame``, 300 Adam steps on ``train`` (seed 0), between two least squares of the linear path where asked, the likelihood on the projected step where asked."""
     torch.manual_seed(0)
     sde = NeuralSDE(13, 3, hidden=64, depth=2, drift_prior=system.kinematics, frame=frame)
     s, a, s2 = train["observation"], train["action"], train["next", "observation"]
     sde.fit_normalization(s, a, s2, system.dt, state_box=system.safety_spec.state_box(), action_box=(system.action_low, system.action_high))
     if least_squares:
         sde.fit_linear_path(s, a, s2, system.dt)
-    loss = SDEModelLoss(sde, dt=system.dt)
+    loss = SDEModelLoss(sde, dt=system.dt, project=system.project if project else None)
     optimizer = torch.optim.Adam(sde.parameters(), 1e-3)
     for _ in range(300):
         batch = train[torch.randint(0, train.shape[0], (256,))]
         optimizer.zero_grad()
         loss(batch)["loss_model_nll"].backward()
         optimizer.step()
+    if least_squares:
+        sde.fit_linear_path(s, a, s2, system.dt)
     return loss
 
 
@@ -208,11 +210,13 @@ def test_model_body_frame_reaches_the_model_and_a_system_without_one_is_rejected
     assert invariant.model_loss.sde.frame.kept_coordinates == (10, 11, 12) and not run.model_loss.sde.frame.invariant
     with pytest.raises(ValueError, match="model_frame_invariant=true needs algo.networks.model_body_frame=true"):
         check_train_config(train_config("env=rocket", "algo.networks.model_frame_invariant=true"))
-    actuators, _ = build_run(train_config("env=rocket", "algo.networks.model_body_frame=true", "algo.networks.model_frame_invariant=true",
-                                          "algo.networks.model_body_fixed_actuators=true", "algo.loop.model_linear_least_squares=true"), tmp_path / "e")
-    assert actuators.model_loss.sde.network_features == 3 and actuators.trainer.optimization_stepper.sizes.model_linear_least_squares
-    with pytest.raises(ValueError, match="model_body_fixed_actuators=true needs algo.networks.model_frame_invariant=true"):
-        check_train_config(train_config("env=rocket", "algo.networks.model_body_frame=true", "algo.networks.model_body_fixed_actuators=true"))
+    actuated = ("env=rocket", "algo.networks.model_body_frame=true", "algo.networks.model_frame_invariant=true",
+                "algo.networks.model_body_fixed_actuators=true", "algo.networks.model_project_likelihood=true")
+    actuators, _ = build_run(train_config(*actuated, "algo.loop.model_linear_least_squares=true"), tmp_path / "e")
+    assert actuators.model_loss.sde.frame.body_fixed_actuators and actuators.trainer.optimization_stepper.sizes.model_linear_least_squares
+    for missing in ("algo.networks.model_frame_invariant=false", "algo.networks.model_project_likelihood=false"):
+        with pytest.raises(ValueError, match="model_body_fixed_actuators=true needs algo.networks.model_frame_invariant=true"):
+            check_train_config(train_config(*actuated, missing))
 
 
 def test_the_invariant_frame_fits_the_rocket_as_well_where_it_has_never_been():
@@ -246,29 +250,46 @@ def test_the_invariant_frame_fits_the_rocket_as_well_where_it_has_never_been():
     assert inv_far[0] < 0.3 * body_far[0] and inv_far[1] < body_far[1] - 10.0, scores
 
 
-def test_body_fixed_actuators_leave_the_position_and_velocity_to_the_linear_path_and_read_only_the_rates():
+def test_body_fixed_actuators_make_the_drift_linear_in_known_inputs_and_the_noise_the_same_everywhere():
     system = make_system("rocket")
     frame = system.model_frame(invariant=True, body_fixed_actuators=True)
-    assert frame.network_coordinates == tuple(range(6, 13)) and system.model_frame(invariant=True).network_coordinates is None
-    data = transitions(system, 256, torch.Generator().manual_seed(3), 0.0, 1.0)
+    assert not frame.drift_network and frame.constant_diffusion and frame.fixed_coordinates == (6, 7, 8, 9)
+    plain = system.model_frame(invariant=True)
+    assert plain.drift_network and not plain.constant_diffusion and plain.fixed_coordinates == () and plain.linear_reads is None
+    data = transitions(system, 512, torch.Generator().manual_seed(3), 0.0, 1.0)
     s, a, s2 = data["observation"], data["action"], data["next", "observation"]
+    other = tilted_states(512, torch.Generator().manual_seed(4), 0.5, 1.5)   # other places, speeds and tilts
+    fast = s.clone()
+    fast[:, 10:] *= 3.0                                                       # rates three times the data's
     for members in (1, 3):
-        kwargs = dict(hidden=16, depth=1, drift_prior=system.kinematics, frame=frame, input_clip=None)
+        kwargs = dict(hidden=16, depth=1, drift_prior=system.kinematics, frame=frame)
         sde = NeuralSDE(13, 3, **kwargs) if members == 1 else NeuralSDEEnsemble(13, 3, members=members, **kwargs)
+        assert (sde.state_features, sde.network_features, sde.diffusion_features) == (15, 9, 1)
+        # the weights the blocks do not read are zero: the rates' row reads neither the velocity nor gravity
+        weight = sde.drift_skip.weight if members == 1 else sde.drift_skip.weight.transpose(-1, -2)
+        assert bool((weight[..., 10:, 3:9] == 0).all()) and bool((weight[..., :6, :3] == 0).all()) and bool((weight[..., 10:, :3] != 0).all())
         sde.fit_normalization(s, a, s2, dt=system.dt)
-        assert sde.state_features == 9 and sde.network_features == 3
         with torch.no_grad():
-            inputs = sde._inputs(s, a)
-            assert torch.equal(sde._network_share(*inputs)[..., :6], torch.zeros_like(sde._network_share(*inputs)[..., :6]))
-            # another velocity and tilt at the same rates: the rates' drift and the diffusion are unchanged
-            other = tilted_states(256, torch.Generator().manual_seed(4), 0.5, 1.5)
-            other[:, 10:] = s[:, 10:]
             drift = sde.member_drift if members > 1 else sde.drift
-            assert torch.allclose(drift(other, a)[..., 10:], drift(s, a)[..., 10:], atol=1e-5)
-            assert torch.allclose(sde.diffusion(other), sde.diffusion(s), atol=1e-6)
+            # the attitude's drift is the kinematics prior's; the diffusion is the same at every state
+            assert torch.allclose(drift(s, a)[..., 6:10], system.kinematics(s)[..., 6:10].expand_as(drift(s, a)[..., 6:10]), atol=1e-6)
+            assert torch.allclose(sde.diffusion(other), sde.diffusion(s)[:1].expand(512, 13))
+            same_rates = other.clone()
+            same_rates[:, 10:] = s[:, 10:]
+            assert torch.allclose(drift(same_rates, a)[..., 10:], drift(s, a)[..., 10:], atol=1e-5)
+            # least squares recovers Euler's equations from the data: exact at three times the data's rates
+            sde.fit_linear_path(s, a, s2, dt=system.dt)
+            rates = drift(fast, a)[..., 10:]
+            assert torch.allclose(rates, system.dynamics(fast, a)[:, 10:].expand_as(rates), atol=1e-3)
             f = sde.drift(s, a)
             sde.refit_state_normalization(3 * s + 1)
             assert torch.allclose(sde.drift(s, a), f, atol=1e-4)
+        # a gradient step leaves the unread weights at zero
+        loss = SDEModelLoss(sde, dt=system.dt)
+        loss(data)["loss_model_nll"].backward()
+        torch.optim.Adam(sde.parameters(), 1e-2).step()
+        weight = sde.drift_skip.weight if members == 1 else sde.drift_skip.weight.transpose(-1, -2)
+        assert bool((weight[..., 10:, 3:9] == 0).all())
     with pytest.raises(ValueError, match="body_fixed_actuators=True needs invariant=True"):
         system.model_frame(body_fixed_actuators=True)
     with pytest.raises(TypeError, match="body_fixed_actuators=1 must be a bool"):
@@ -295,26 +316,38 @@ def test_fit_linear_path_solves_an_affine_drift_exactly_for_every_member_and_rej
         sde.fit_linear_path(s, a, s2, dt=0.0)
 
 
-def test_least_squares_and_body_fixed_actuators_fit_the_rocket_where_its_tilt_is_new():
-    """Known answer: trained at tilts up to 0.5 rad, scored at 0.5-1.2 rad (the same networks, 300 steps).
+def test_least_squares_and_body_fixed_actuators_fit_the_rocket_where_its_tilt_and_rates_are_new():
+    """Known answer: trained at tilts up to 0.5 rad and rates up to 1 rad/s, scored at tilts of 0.5-1.2 rad and at rates 2.5 times as fast (300 steps).
 
-    The gap to the true density (r and v) on fresh transitions. Measured on seeds 0-2: the
-    invariant frame by gradient steps alone 0.85-0.93 nats at the training tilts and 11.9-14.5 at
-    the new ones; with the linear path's least squares first 0.09-0.14 and 0.49-0.56; with
-    body_fixed_actuators as well 0.032-0.038 and 0.11-0.13.
+    The gap to the true density (r and v) and the NLL of the rates (noise-free) on fresh
+    transitions, the likelihood on the projected step. Measured on seeds 0-2 (near / new tilts /
+    fast rates): the invariant frame by gradient steps alone, gaps 0.81-0.96 / 12.0-13.5 /
+    0.87-1.07 nats and the rates' NLL -14.7 near, 15.4 to 20.3 at fast rates; with the linear
+    path's least squares before and after, gaps 0.020-0.039 / 0.36-0.49 / 0.057-0.079, rates' NLL
+    21.1 to 23.2 at fast rates; with body_fixed_actuators as well, gaps 0.013-0.081 / 0.091-0.124
+    / 0.014-0.069 and the rates' NLL -24.9 to -26.9, the same near, tilted and fast (its floor,
+    3 x log(1e-4 sqrt(0.1)) + const, is -28.3; 300 steps do not shrink the diffusion that far).
     """
     system = make_system("rocket")
     generator = torch.Generator().manual_seed(0)
     train = transitions(system, 4096, generator, 0.0, 0.5)
-    tests = [transitions(system, 1024, generator, 0.0, 0.5), transitions(system, 1024, generator, 0.5, 1.2)]
-    gaps = {}
+    near = transitions(system, 1024, generator, 0.0, 0.5)
+    fast = near.clone()
+    fast["observation"] = near["observation"] * torch.cat((torch.ones(10), torch.full((3,), 2.5)))
+    fast["next", "observation"] = system.step(fast["observation"], fast["action"])
+    tests = [near, transitions(system, 1024, generator, 0.5, 1.2), fast]
+    scores = {}
     invariant, actuators = system.model_frame(invariant=True), system.model_frame(invariant=True, body_fixed_actuators=True)
     for name, frame, least_squares in (("gradient", invariant, False), ("least_squares", invariant, True), ("actuators", actuators, True)):
-        loss = fitted_rocket_model(system, train, frame, least_squares)
+        loss = fitted_rocket_model(system, train, frame, least_squares, project=True)   # the likelihood of the loop's projected step
         with torch.no_grad():
-            gaps[name] = [
-                float(system.nll_gap(loss.member_nll(d, coordinates=True).mean(0), d["observation"], d["action"], d["next", "observation"]).sum(-1).mean())
-                for d in tests
-            ]
-    assert gaps["least_squares"][1] < 0.1 * gaps["gradient"][1], gaps
-    assert gaps["actuators"][0] < 0.1 and gaps["actuators"][1] < 0.25 and gaps["actuators"][1] < 0.5 * gaps["least_squares"][1], gaps
+            scores[name] = []
+            for d in tests:
+                per = loss.member_nll(d, coordinates=True).mean(0)
+                gap = system.nll_gap(per, d["observation"], d["action"], d["next", "observation"]).sum(-1).mean()
+                scores[name].append((round(float(gap), 3), round(float(per[..., 10:].sum(-1).mean()), 2)))
+    gradient, least, actuated = scores["gradient"], scores["least_squares"], scores["actuators"]
+    assert least[1][0] < 0.1 * gradient[1][0], scores
+    assert all(gap < 0.15 for gap, _ in actuated), scores
+    rates = [r for _, r in actuated]
+    assert max(rates) - min(rates) < 0.01 and max(rates) < -24.0 and actuated[2][1] < least[2][1] - 30.0, scores

@@ -731,3 +731,25 @@ def test_the_newest_batch_score_splits_into_the_gap_to_the_true_density_and_the_
     with pytest.raises(ValueError, match="true_system has 4 state coordinates but the model 2"):
         SoftBarrierStepper(loss, BarrierLoss(barrier, model, policy), SoftBarrierPolicyLoss(policy, barrier, model, horizon=3), rb,
                            true_system=make("cartpole").system)
+
+
+def test_fit_model_with_linear_least_squares_ends_on_the_least_squares_linear_path():
+    """Before and after the steps the linear path is solved: on a linear system the fit ends with the drift's
+    error at least squares' (the network's share included), which the same steps without it do not reach."""
+    torch.manual_seed(0)
+    s, a = torch.randn(1024, 2), torch.randn(1024, 1)
+    s2 = s + 0.1 * torch.cat((s[:, 1:], 3 * a - s[:, :1]), -1)
+    rb = ReplayBuffer(storage=LazyTensorStorage(2000))
+    rb.extend(TensorDict({"observation": s, "action": a, ("next", "observation"): s2}, [1024]))
+    errors = {}
+    for solve in (False, True):
+        torch.manual_seed(1)
+        sde = NeuralSDE(2, 1, hidden=16, depth=1)
+        fit_model(SDEModelLoss(sde, dt=0.1), rb, steps=50, linear_least_squares=solve)
+        with torch.no_grad():
+            errors[solve] = float((s + 0.1 * sde.drift(s, a) - s2).pow(2).mean())
+            if solve:       # solving again changes nothing: the fit ended on it
+                before = sde.drift(s, a)
+                sde.fit_linear_path(s, a, s2, dt=0.1)
+                assert torch.allclose(sde.drift(s, a), before, atol=1e-5)
+    assert errors[True] < 0.1 * errors[False], errors

@@ -109,25 +109,32 @@ class RigidBodyFrame:
     noise of another shape per axis would need ``invariant=False``). What the model learns at one
     place and heading then holds at every other, where a moving policy arrives.
 
-    With ``body_fixed_actuators=True`` as well, the frame also states how a body whose actuators are
-    fixed to it moves in a uniform field without drag: the body-frame force is an affine function
-    of the action (``R(q)^T v_dot = F(a) / m + R(q)^T g``, affine in the action and the gravity
-    feature) and the torque a function of the action and the rates (``w_dot = J^-1 (M(a) - w x J w)``).
-    So only the attitude's and the rates' drift need the drift network, and it reads only ``w``
-    and the action (:attr:`network_coordinates`); the position's and the velocity's drift are the
-    model's linear path on its inputs alone. The diffusion network reads only ``w`` too: noise that
-    such a body meets (gusts, thrust noise) does not change with where it is, how it is tilted or
-    how fast it goes. A rate's drift then cannot change with the velocity or the attitude, nor a
-    velocity's drift or the noise bend where the data ends. The rocket and the quadrotor are such
-    bodies; one with drag or with forces that depend on the rates would need it ``False``.
+    With ``body_fixed_actuators=True`` as well, the frame states how a body whose actuators are
+    fixed to it moves in a uniform field without drag: the body-frame force and torque are affine
+    functions of the action. Then every part of the drift is linear in known inputs, with unknown
+    coefficients (mass, inertia, the actuators' force and torque maps, gravity):
+
+    * the velocity's, in body coordinates: ``R(q)^T v_dot = F(a) / m + R(q)^T g``, affine in the
+      action and the gravity feature; the position's, ``r_dot = v``, is the kinematics prior's;
+    * the rates': Euler's equations ``w_dot = J^-1 (M(a) - w x J w)``, affine in the action and the
+      products ``w_i w_j`` (:meth:`linear_features`);
+    * the attitude's: the kinematics prior's alone (:attr:`fixed_coordinates`), which is exact
+      once the step is projected onto the unit sphere as the system's own step is.
+
+    So the model needs no drift network (``drift_network = False``): its drift is the linear path,
+    each block reading only its own inputs (:attr:`linear_reads`), which least squares solves
+    exactly (:meth:`~sbrl.modules.NeuralSDE.fit_linear_path`). The noise is taken to be the same
+    everywhere (``constant_diffusion``), as the rocket's and the quadrotor's is. Nothing of this
+    bends where the data ends: what the model has learned holds at any rate, tilt or speed the
+    policy reaches. A body with drag, or with forces that depend on the state, would need it ``False``.
 
     Args:
         down: gravity's direction in the inertial frame, 3 entries (normalised here).
         velocity_scale (float): the velocity feature is ``R(q)^T v / velocity_scale`` (S's half-width of v).
         invariant (bool): the networks read only ``w`` and the features (see above). Default ``False``:
             they read the whole state beside the features, and the quaternion block is not turned.
-        body_fixed_actuators (bool): with ``invariant``, the drift network writes only the attitude's
-            and the rates' drift and reads only ``w`` and the action (see above). Default ``False``.
+        body_fixed_actuators (bool): with ``invariant``, the drift is linear in known inputs and the
+            noise the same everywhere (see above). Default ``False``.
 
     Example:
         >>> frame = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0)
@@ -140,8 +147,9 @@ class RigidBodyFrame:
         >>> invariant = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant=True)
         >>> invariant.kept_coordinates, torch.allclose(invariant.to_world(s, invariant.to_body(s, x)), x)
         ((10, 11, 12), True)
-        >>> RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant=True, body_fixed_actuators=True).network_coordinates
-        (6, 7, 8, 9, 10, 11, 12)
+        >>> actuated = RigidBodyFrame(down=[0.0, 0.0, -1.0], velocity_scale=10.0, invariant=True, body_fixed_actuators=True)
+        >>> actuated.drift_network, actuated.fixed_coordinates, actuated.linear_features(s).shape
+        (False, (6, 7, 8, 9), torch.Size([2, 6]))
     """
 
     out_features = 6
@@ -158,8 +166,8 @@ class RigidBodyFrame:
             raise TypeError(f"body_fixed_actuators={body_fixed_actuators!r} must be a bool.")
         if body_fixed_actuators and not invariant:
             raise ValueError(
-                "body_fixed_actuators=True needs invariant=True (the drift network then reads the body rates alone, "
-                "which only the invariant frame keeps apart); set both, or neither."
+                "body_fixed_actuators=True needs invariant=True (the drift's inputs are then the body rates and the body-frame "
+                "features, which only the invariant frame keeps apart); set both, or neither."
             )
         self.down = down / down.norm()
         self.velocity_scale = float(velocity_scale)
@@ -169,8 +177,19 @@ class RigidBodyFrame:
         # the blocks that turn with the body, whose diffusion must then be the same in each direction
         self.isotropic_blocks = ((0, 1, 2), (3, 4, 5), (6, 7, 8, 9)) if invariant else None
         self.body_fixed_actuators = body_fixed_actuators
-        # the drift coordinates the drift network writes, reading only the kept coordinates (None: all, reading everything)
-        self.network_coordinates = tuple(range(6, 13)) if body_fixed_actuators else None
+        # the drift's structure (see above); the defaults are a plain model's
+        self.drift_network = not body_fixed_actuators
+        self.constant_diffusion = body_fixed_actuators
+        self.fixed_coordinates = (6, 7, 8, 9) if body_fixed_actuators else ()
+        self.linear_out_features = 6 if body_fixed_actuators else 0          # linear_features' size
+        # what each block's linear path reads besides the action: the position and velocity the body-frame features, the rates w and their products
+        self.linear_reads = (((0, 1, 2, 3, 4, 5), ("features",)), ((10, 11, 12), ("kept", "linear"))) if body_fixed_actuators else None
+
+    def linear_features(self, state: torch.Tensor) -> torch.Tensor:
+        """The products ``w_i w_j / 100`` (``i <= j``) of the body rates, ``(*batch, 6)``: Euler's gyroscopic term ``w x J w`` is linear in them."""
+        w = state[..., 10:13] / 10.0
+        i, j = torch.triu_indices(3, 3)
+        return w[..., i] * w[..., j]
 
     def _rotated(self, q: torch.Tensor, x: torch.Tensor, inverse: bool) -> torch.Tensor:
         q = q.expand(*x.shape[:-1], 4)

@@ -112,12 +112,13 @@ class ControlSystem(nn.Module):
         ``(*batch, out_features)``), ``to_body(state, x)`` and ``to_world(state, x)`` (a drift-shaped
         ``(*batch, state_dim)`` vector into that frame and back), ``kept_coordinates`` (the state
         coordinates the networks still read, ``None`` for all) and ``isotropic_blocks`` (coordinate
-        blocks whose diffusion is one value, ``None`` for none) and ``network_coordinates`` (the drift
-        coordinates the drift network writes, reading only the kept coordinates; ``None`` for all):
-        :class:`~sbrl.modules.NeuralSDE`'s ``frame``. ``invariant``: the networks read only what the
-        dynamics' symmetries leave unchanged; ``body_fixed_actuators``: the system's forces come from
-        actuators fixed to the body, so the drift network is needed only where the torque acts. Like :meth:`kinematics` it may use the state's layout and definition only, no
-        mass, force or coefficient. ``None`` here.
+        blocks whose diffusion is one value, ``None`` for none), and optionally the drift's structure
+        (``linear_features``, ``linear_reads``, ``fixed_coordinates``, ``drift_network``,
+        ``constant_diffusion``): :class:`~sbrl.modules.NeuralSDE`'s ``frame``. ``invariant``: the
+        networks read only what the dynamics' symmetries leave unchanged; ``body_fixed_actuators``:
+        the system's force and torque are affine in the action, so that the drift is linear in known
+        inputs. Like :meth:`kinematics` it may use the state's layout and definition only, no mass,
+        force or coefficient. ``None`` here.
         """
         return None
 

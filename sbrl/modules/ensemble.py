@@ -86,8 +86,9 @@ class NeuralSDEEnsemble(NeuralSDE):
         self.drift_net = ensemble_mlp(members, drift_in, out, hidden, depth, activation)
         self.drift_skip = EnsembleLinear(members, features + action_dim, state_dim)
         self.diffusion_net = ensemble_mlp(
-            members, self.network_features, state_dim, kwargs.get("diffusion_hidden", 64), kwargs.get("diffusion_depth", 2), activation
+            members, self.diffusion_features, state_dim, kwargs.get("diffusion_hidden", 64), kwargs.get("diffusion_depth", 2), activation
         )
+        self._mask_linear_path()
         self._index: torch.Tensor | None = None
 
     # -- all members ---------------------------------------------------------------------------
@@ -104,13 +105,13 @@ class NeuralSDEEnsemble(NeuralSDE):
         """Every member's ``f(s, a)``, ``(E, *batch, state_dim)``."""
         batch = state.shape[:-1]
         raw = self._network_drift(*self._inputs(state, action))
-        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw).reshape(self.members, *batch, self.state_dim))
+        return self._prior(state) + self._from_frame(state, self._denormalized(raw).reshape(self.members, *batch, self.state_dim))
 
     def member_diffusion(self, state: torch.Tensor) -> torch.Tensor:
         """Every member's ``g(s)``, ``(E, *batch, state_dim)``."""
         if self.deterministic:
             return torch.zeros(self.members, *state.shape, device=state.device, dtype=state.dtype)
-        return self._diffusion_of(self.diffusion_net(self._stacked(self._state_input(state)[..., : self.network_features]))).reshape(self.members, *state.shape)
+        return self._diffusion_of(self.diffusion_net(self._stacked(self._diffusion_input(state)))).reshape(self.members, *state.shape)
 
     def member_transition(self, state: torch.Tensor, action: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member's Euler step Gaussian: means and stds ``(E, *batch, state_dim)``."""

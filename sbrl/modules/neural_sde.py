@@ -141,11 +141,16 @@ class NeuralSDE(nn.Module):
             ``None`` (``RigidBodyFrame(..., invariant=True)``) narrows the networks' state input to
             those coordinates beside its features, and one whose ``isotropic_blocks`` is not
             ``None`` makes the diffusion the mean over each of those blocks (the same in every
-            direction of it). One whose ``network_coordinates`` is not ``None``
-            (``RigidBodyFrame(..., body_fixed_actuators=True)``) leaves the other coordinates' drift
-            to the linear skip path alone: the drift network writes only those coordinates, and it
-            and the diffusion network read only the kept ones (the drift network also the action). Like the prior it is not a submodule, and a loaded
-            model needs the same frame. ``None``: the state's coordinates. Default ``None``.
+            direction of it). A frame may also state the drift's structure
+            (``RigidBodyFrame(..., body_fixed_actuators=True)``): ``linear_features(s)``
+            (``linear_out_features`` of them) are inputs that only the linear skip path reads;
+            ``linear_reads`` (pairs of drift coordinates and the input groups ``"kept"``,
+            ``"features"``, ``"linear"`` they read, beside the action) restricts each coordinate's
+            linear path, its other weights held at zero; ``fixed_coordinates`` are left to the
+            prior alone; ``drift_network=False`` drops the drift network (the drift is then the
+            linear path, which :meth:`fit_linear_path` solves exactly); ``constant_diffusion=True``
+            makes the diffusion the same at every state. Like the prior it is not a submodule, and
+            a loaded model needs the same frame. ``None``: the state's coordinates. Default ``None``.
 
     Example:
         >>> sde = NeuralSDE(state_dim=2, action_dim=1, hidden=16, depth=1)
@@ -209,19 +214,17 @@ class NeuralSDE(nn.Module):
             if self.angles:
                 raise ValueError(f"angles={self.angles} and a frame that keeps only {kept} of the state do not combine; drop one of them.")
         self._kept = kept
-        network = None if frame is None else getattr(frame, "network_coordinates", None)
-        if network is not None:
-            network = tuple(int(i) for i in network)
-            if kept is None:
-                raise ValueError(f"the frame's network_coordinates {network} need kept_coordinates (the drift network reads only those).")
-            if not network or any(not 0 <= i < state_dim for i in network) or len(set(network)) != len(network):
-                raise ValueError(f"the frame's network_coordinates {network} must be distinct state coordinates in [0, {state_dim}).")
-        # the drift network's output mask (None: it writes every coordinate); not persistent, like the others
-        written = None
-        if network is not None:
-            written = torch.zeros(state_dim)
-            written[list(network)] = 1.0
-        self.register_buffer("_network_mask", written, persistent=False)
+        # what the frame states of the drift's structure (RigidBodyFrame's body_fixed_actuators): whether a drift network is
+        # needed at all, and the coordinates whose drift is the prior's alone (neither it nor the linear path writes them)
+        self._drift_network = True if frame is None else bool(getattr(frame, "drift_network", True))
+        fixed = () if frame is None else tuple(int(i) for i in getattr(frame, "fixed_coordinates", ()))
+        if any(not 0 <= i < state_dim for i in fixed):
+            raise ValueError(f"the frame's fixed_coordinates {fixed} must be state coordinates in [0, {state_dim}).")
+        free = None
+        if fixed:
+            free = torch.ones(state_dim)
+            free[list(fixed)] = 0.0
+        self.register_buffer("_free_mask", free, persistent=False)
         # the diffusion's block mean (identity outside the frame's isotropic blocks); not persistent, like the mask
         blocks = None if frame is None else getattr(frame, "isotropic_blocks", None)
         average = torch.eye(state_dim)
@@ -236,12 +239,33 @@ class NeuralSDE(nn.Module):
         mask[list(self.angles)] = True
         # not persistent: the constructor sets it, so checkpoints keep their keys
         self.register_buffer("_angle_mask", mask, persistent=False)
-        # what the networks read of the state
-        self.state_features = (
-            (state_dim + len(self.angles) if kept is None else len(kept)) + (0 if frame is None else int(frame.out_features))
-        )
-        # what the drift and diffusion networks read of that: the kept coordinates alone where the drift network writes only some
-        self.network_features = self.state_features if network is None else len(kept)
+        # the frame's features that only the linear path reads (after its other features)
+        self.linear_features = 0 if frame is None else int(getattr(frame, "linear_out_features", 0))
+        normalized = state_dim + len(self.angles) if kept is None else len(kept)
+        frame_features = 0 if frame is None else int(frame.out_features)
+        # what the networks read of the state: the (kept) normalised state, the frame's features, its linear features
+        self.state_features = normalized + frame_features + self.linear_features
+        # what the drift and diffusion networks read of that: all but the linear features
+        self.network_features = self.state_features - self.linear_features
+        # each drift coordinate's inputs to the linear path (None: all of them); the actions are always read
+        reads = None if frame is None else getattr(frame, "linear_reads", None)
+        if reads is not None:
+            groups = {"kept": range(normalized), "features": range(normalized, normalized + frame_features),
+                      "linear": range(normalized + frame_features, self.state_features)}
+            mask = torch.ones(state_dim, self.state_features + action_dim, dtype=torch.bool)
+            for rows, read in reads:
+                unknown = set(read) - set(groups)
+                if unknown or any(not 0 <= i < state_dim for i in rows):
+                    raise ValueError(f"the frame's linear_reads entry {(rows, read)} must name state coordinates in [0, {state_dim}) and groups of {sorted(groups)}.")
+                rows = torch.tensor(list(rows), dtype=torch.long)
+                mask[rows, : self.state_features] = False
+                for group in read:
+                    mask[rows[:, None], torch.tensor(list(groups[group]), dtype=torch.long)] = True
+            reads = mask
+        self.register_buffer("_linear_reads", reads, persistent=False)
+        # a frame's constant diffusion (the same noise everywhere): the diffusion network reads a constant 1, not the state
+        self._constant_diffusion = bool(getattr(frame, "constant_diffusion", False))
+        self.diffusion_features = 1 if self._constant_diffusion else self.network_features
         self.state_norm = Normalizer(state_dim)
         self.action_norm = Normalizer(action_dim)
         self.velocity_norm = Normalizer(state_dim, min_scale=1e-6)
@@ -270,11 +294,12 @@ class NeuralSDE(nn.Module):
         # then fitted exactly instead of approximated by the MLP.
         self.drift_skip = nn.Linear(self.state_features + action_dim, state_dim)
         self.diffusion_net = MLP(
-            in_features=self.network_features,
+            in_features=self.diffusion_features,
             out_features=state_dim,
             num_cells=[diffusion_hidden] * diffusion_depth,
             activation_class=activation,
         )
+        self._mask_linear_path()
 
     # -- normalisation ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -361,10 +386,10 @@ class NeuralSDE(nn.Module):
                 weight[:, :d, :].mul_(ratio[None, :, None])
 
     def _state_input_layers(self) -> list[nn.Module]:
-        """The layers whose input starts with the normalised state: the first of the drift and diffusion MLPs, and the skip."""
+        """The layers whose input starts with the normalised state: the first of the drift and diffusion MLPs (not the latter's with a constant diffusion), and the skip."""
         def first(net: nn.Module) -> nn.Module:
             return next(m for m in net.modules() if m is not net and hasattr(m, "weight") and hasattr(m, "bias"))
-        return [first(self.drift_net), self.drift_skip, first(self.diffusion_net)]
+        return [first(self.drift_net), self.drift_skip] + ([] if self._constant_diffusion else [first(self.diffusion_net)])
 
     # -- coefficients ----------------------------------------------------------------------------
     def _check(self, state: torch.Tensor, action: torch.Tensor | None = None) -> None:
@@ -391,6 +416,8 @@ class NeuralSDE(nn.Module):
         if self._kept is not None:
             s = s[..., list(self._kept)]
         extra = self.frame.features(clamped)
+        if self.linear_features:
+            extra = torch.cat((extra, self.frame.linear_features(clamped)), dim=-1)
         if self.input_clip is not None:
             extra = extra.clamp(-self.input_clip, self.input_clip)
         return torch.cat((s, extra), dim=-1)
@@ -412,32 +439,45 @@ class NeuralSDE(nn.Module):
         return self._state_input(state), self.action_norm(action)
 
     def _network_drift(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """The networks' normalised drift from the state input ``s`` and the normalised action ``a``: the drift network's share plus the linear skip path.
+        """The networks' normalised drift from the state input ``s`` and the normalised action ``a``: the drift network's share plus the linear skip path."""
+        return self._network_share(s, a) + self._linear_path(torch.cat((s, a), dim=-1))
 
-        Where the drift network writes only some coordinates, the skip path's rows of those read
-        only what the network reads (and the action): its other inputs are zeroed there.
-        """
-        skip = self.drift_skip(torch.cat((s, a), dim=-1))
-        if self._network_mask is not None:
-            read = torch.cat((s[..., : self.network_features], torch.zeros_like(s[..., self.network_features :]), a), dim=-1)
-            skip = torch.where(self._network_mask.bool(), self.drift_skip(read), skip)
-        return self._network_share(s, a) + skip
+    def _linear_path(self, x: torch.Tensor) -> torch.Tensor:
+        """The linear skip path on the inputs ``x``, each drift coordinate from the inputs the frame's ``linear_reads`` gives it."""
+        layer = self.drift_skip
+        if self._linear_reads is None:
+            return layer(x)
+        if layer.weight.dim() == 2:                                    # nn.Linear: W (out, in)
+            return F.linear(x, layer.weight * self._linear_reads, layer.bias)
+        return torch.baddbmm(layer.bias, x, layer.weight * self._linear_reads.T)   # EnsembleLinear: W (E, in, out)
+
+    @torch.no_grad()
+    def _mask_linear_path(self) -> None:
+        """Zero the linear path's weights that the frame's ``linear_reads`` leaves out, so that they stay zero (no gradient reaches them) and a refit's shift of the bias sees only the weights in use."""
+        if self._linear_reads is not None:
+            weight = self.drift_skip.weight
+            weight.mul_(self._linear_reads if weight.dim() == 2 else self._linear_reads.T)
 
     def _network_share(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """The drift network's share of the normalised drift: only the coordinates it writes, from what it reads."""
+        """The drift network's share of the normalised drift (zero where the frame needs none: ``drift_network=False``)."""
+        if not self._drift_network:
+            return torch.zeros(*s.shape[:-1], self.state_dim, device=s.device, dtype=s.dtype)
         read = s[..., : self.network_features]
         if self.control_affine:
             out = self.drift_net(read)
             f0, gain = out[..., : self.state_dim], out[..., self.state_dim :]
-            raw = f0 + (gain.unflatten(-1, (self.state_dim, self.action_dim)) @ a.unsqueeze(-1)).squeeze(-1)
-        else:
-            raw = self.drift_net(torch.cat((read, a), dim=-1))
-        return raw if self._network_mask is None else raw * self._network_mask
+            return f0 + (gain.unflatten(-1, (self.state_dim, self.action_dim)) @ a.unsqueeze(-1)).squeeze(-1)
+        return self.drift_net(torch.cat((read, a), dim=-1))
 
     def drift(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``f(s, a)``, shape ``(*batch, state_dim)``."""
         raw = self._network_drift(*self._inputs(state, action))
-        return self._prior(state) + self._from_frame(state, self.velocity_norm.denormalize(raw))
+        return self._prior(state) + self._from_frame(state, self._denormalized(raw))
+
+    def _denormalized(self, raw: torch.Tensor) -> torch.Tensor:
+        """The networks' normalised drift ``raw`` in state units (in the networks' frame), zero on the frame's fixed coordinates."""
+        drift = self.velocity_norm.denormalize(raw)
+        return drift if self._free_mask is None else drift * self._free_mask
 
     @torch.no_grad()
     def fit_linear_path(self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor, dt: float) -> None:
@@ -475,12 +515,18 @@ class NeuralSDE(nn.Module):
         s, a = self._inputs(states, actions)
         inputs = torch.cat((s, a, torch.ones_like(s[..., :1])), dim=-1).double()
         rest = (target - self._network_share(s, a)).double()
-        solution = torch.linalg.lstsq(inputs, rest).solution
-        if self._network_mask is not None:                             # the network's coordinates: from what it reads alone
-            read = list(range(self.network_features)) + list(range(s.shape[-1], inputs.shape[-1]))
-            restricted = torch.zeros_like(solution)
-            restricted[..., read, :] = torch.linalg.lstsq(inputs[..., read], rest).solution
-            solution = torch.where(self._network_mask.bool(), restricted, solution)
+        if self._linear_reads is None:
+            solution = torch.linalg.lstsq(inputs, rest).solution
+        else:                                                          # each group of coordinates from the inputs it reads (and the bias)
+            reads = torch.cat((self._linear_reads, torch.ones_like(self._linear_reads[:, :1])), dim=-1)
+            solution = torch.zeros(*rest.shape[:-2], inputs.shape[-1], self.state_dim, dtype=rest.dtype, device=rest.device)
+            for pattern in torch.unique(reads, dim=0):
+                rows = (reads == pattern).all(-1).nonzero().squeeze(-1)
+                columns = pattern.nonzero().squeeze(-1)
+                part = torch.linalg.lstsq(inputs[..., columns], rest[..., rows]).solution
+                solution[..., columns[:, None], rows] = part
+        if self._free_mask is not None:                                # the prior's coordinates: no linear path
+            solution = solution * self._free_mask.double()
         solution = solution.to(target)
         layer = self.drift_skip
         if layer.weight.dim() == 2:                                    # nn.Linear: W (out, in)
@@ -494,7 +540,13 @@ class NeuralSDE(nn.Module):
         """``g(s) > 0`` (zeros in deterministic mode), shape ``(*batch, state_dim)``."""
         if self.deterministic:
             return torch.zeros_like(state)
-        return self._diffusion_of(self.diffusion_net(self._state_input(state)[..., : self.network_features]))
+        return self._diffusion_of(self.diffusion_net(self._diffusion_input(state)))
+
+    def _diffusion_input(self, state: torch.Tensor) -> torch.Tensor:
+        """What the diffusion network reads: the state input as the drift network reads it, or a constant 1 with a frame's ``constant_diffusion``."""
+        if self._constant_diffusion:
+            return torch.ones(*state.shape[:-1], 1, device=state.device, dtype=state.dtype)
+        return self._state_input(state)[..., : self.network_features]
 
     def _diffusion_of(self, raw: torch.Tensor) -> torch.Tensor:
         """The diffusion from the network's output ``raw``: ``floor + scale * softplus(raw)``, averaged over each of the frame's isotropic blocks."""

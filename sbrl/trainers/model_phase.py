@@ -174,11 +174,14 @@ def fit_model(
     that of the raw iterates, so the next fit goes on from the average. With early stopping, the
     average is what is measured on the held-out transitions and what is restored.
 
-    Least squares: with ``linear_least_squares``, before the first step the model's linear skip
-    path is set to the least-squares fit of the training transitions' velocities given its drift
-    network (:meth:`~sbrl.modules.NeuralSDE.fit_linear_path`), after the normalisations; the
-    gradient steps then go on from there. Where part of the drift is affine in the model's inputs,
-    that part is then exact from the first step, at every fit.
+    Least squares: with ``linear_least_squares``, the model's linear skip path is set to the
+    least-squares fit of the training transitions' velocities given its drift network
+    (:meth:`~sbrl.modules.NeuralSDE.fit_linear_path`) before the first step (after the
+    normalisations) and again after the last (after early stopping's or the average's weights
+    are loaded). Where part of the drift is affine in the model's inputs, that part is exact from
+    the first step, and the fit ends on it exact: Adam moves every weight by about its learning
+    rate per step however small the gradient, which on a noise-free coordinate (the rates, whose
+    learned spread is a few 1e-5) is many standard deviations.
 
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
@@ -202,7 +205,7 @@ def fit_model(
         heldout_share, patience, eval_every: early stopping (see above; share 0: none).
         recent, recent_share: recency (see above; share 0: uniform over the buffer).
         average_decay: the decay of the parameters' moving average (see above; 0: none, the last step's weights).
-        linear_least_squares: set the linear path by least squares before the steps (see above).
+        linear_least_squares: set the linear path by least squares before and after the steps (see above).
 
     Example:
         >>> from tensordict import TensorDict
@@ -254,12 +257,16 @@ def fit_model(
     elif refit_state_input:
         seen = buffer[:] if data is None else data if heldout is None else torch.cat([data, heldout])
         sde.refit_state_normalization(loss.get_input(seen, "observation"))
-    if linear_least_squares:
-        training: TensorDictBase = buffer[:] if data is None else data
+    training: TensorDictBase = buffer[:] if data is None else data
+
+    def solve_linear_path() -> None:
         sde.fit_linear_path(
             loss.get_input(training, "observation"), loss.get_input(training, "action"),
             loss.get_input(training, "next_observation"), loss.dt,
         )
+
+    if linear_least_squares:
+        solve_linear_path()
     if optimizer is None:
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
     result = FitResult()
@@ -303,5 +310,7 @@ def fit_model(
         sde.load_state_dict(best_state)
     elif average is not None:
         sde.load_state_dict(average.module.state_dict())
+    if linear_least_squares:
+        solve_linear_path()
     result.mse, result.pred_std = float(out["model_mse"]), float(out["model_pred_std"])
     return result

@@ -122,8 +122,8 @@ class PhaseSizes:
         policy_initial_share: share of the policy's start states drawn from S0 (1 without bootstrap).
         policy_replay_share: share drawn from the real states in the replay buffer; the rest are
             imagined states of the current policy (rollouts from S0 through the model).
-        model_linear_least_squares: before every fit, the model's linear path is set to the
-            least-squares fit of the replayed transitions given its drift network
+        model_linear_least_squares: before and after every fit, the model's linear path is set to
+            the least-squares fit of the replayed transitions given its drift network
             (:func:`~sbrl.trainers.model_phase.fit_model`'s ``linear_least_squares``); ``False``,
             the default: gradient steps alone.
         value_lr: Adam learning rate of the value (bootstrapped phase only).

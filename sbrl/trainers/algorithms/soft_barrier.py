@@ -213,10 +213,13 @@ class SoftBarrierAlgorithm:
                 "algo.networks.model_frame_invariant=true needs algo.networks.model_body_frame=true (the invariant inputs are the "
                 "body frame's); set both, or neither."
             )
-        if algo.networks.model_body_fixed_actuators and not algo.networks.model_frame_invariant:
+        if algo.networks.model_body_fixed_actuators and not (
+            algo.networks.model_frame_invariant and algo.networks.model_kinematics and algo.networks.model_project_likelihood
+        ):
             raise ValueError(
-                "algo.networks.model_body_fixed_actuators=true needs algo.networks.model_frame_invariant=true (and model_body_frame=true: "
-                "the drift network then reads the body rates alone, which only the invariant frame keeps apart); set them, or leave it false."
+                "algo.networks.model_body_fixed_actuators=true needs algo.networks.model_frame_invariant=true (with model_body_frame=true: "
+                "the drift's inputs are the invariant frame's), model_kinematics=true and model_project_likelihood=true (the attitude's drift "
+                "is then the kinematics prior's alone, exact once the step is projected); set them, or leave it false."
             )
         if not algo.networks.model_input_clip > 0:
             raise ValueError(f"algo.networks.model_input_clip={algo.networks.model_input_clip!r} is invalid: expected a number > 0.")
