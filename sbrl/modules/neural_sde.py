@@ -513,20 +513,25 @@ class NeuralSDE(nn.Module):
         states, actions, next_states = (x.reshape(-1, x.shape[-1]) for x in (states, actions, next_states))
         target = self.velocity_norm.normalize(self._to_frame(states, (next_states - states - self._prior(states) * dt) / dt))
         s, a = self._inputs(states, actions)
-        inputs = torch.cat((s, a, torch.ones_like(s[..., :1])), dim=-1).double()
-        rest = (target - self._network_share(s, a)).double()
+        # in float64 on the CPU with the SVD driver: inputs the data never moves (a rate that stays 0) give columns of
+        # norm ~1e-6, on which the default driver's solution is off by whole units
+        inputs = torch.cat((s, a, torch.ones_like(s[..., :1])), dim=-1).double().cpu()
+        rest = (target - self._network_share(s, a)).double().cpu()
+
+        def lstsq(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            return torch.linalg.lstsq(x, y, driver="gelsd").solution
+
         if self._linear_reads is None:
-            solution = torch.linalg.lstsq(inputs, rest).solution
+            solution = lstsq(inputs, rest)
         else:                                                          # each group of coordinates from the inputs it reads (and the bias)
-            reads = torch.cat((self._linear_reads, torch.ones_like(self._linear_reads[:, :1])), dim=-1)
-            solution = torch.zeros(*rest.shape[:-2], inputs.shape[-1], self.state_dim, dtype=rest.dtype, device=rest.device)
+            reads = torch.cat((self._linear_reads, torch.ones_like(self._linear_reads[:, :1])), dim=-1).cpu()
+            solution = torch.zeros(*rest.shape[:-2], inputs.shape[-1], self.state_dim, dtype=rest.dtype)
             for pattern in torch.unique(reads, dim=0):
                 rows = (reads == pattern).all(-1).nonzero().squeeze(-1)
                 columns = pattern.nonzero().squeeze(-1)
-                part = torch.linalg.lstsq(inputs[..., columns], rest[..., rows]).solution
-                solution[..., columns[:, None], rows] = part
+                solution[..., columns[:, None], rows] = lstsq(inputs[..., columns], rest[..., rows])
         if self._free_mask is not None:                                # the prior's coordinates: no linear path
-            solution = solution * self._free_mask.double()
+            solution = solution * self._free_mask.double().cpu()
         solution = solution.to(target)
         layer = self.drift_skip
         if layer.weight.dim() == 2:                                    # nn.Linear: W (out, in)

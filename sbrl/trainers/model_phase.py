@@ -178,10 +178,11 @@ def fit_model(
     least-squares fit of the training transitions' velocities given its drift network
     (:meth:`~sbrl.modules.NeuralSDE.fit_linear_path`) before the first step (after the
     normalisations) and again after the last (after early stopping's or the average's weights
-    are loaded). Where part of the drift is affine in the model's inputs, that part is exact from
-    the first step, and the fit ends on it exact: Adam moves every weight by about its learning
-    rate per step however small the gradient, which on a noise-free coordinate (the rates, whose
-    learned spread is a few 1e-5) is many standard deviations.
+    are loaded), and the gradient steps leave it as it is (they fit the drift network and the
+    diffusion to it). Where part of the drift is affine in the model's inputs, that part is exact
+    throughout: Adam moves every weight by about its learning rate per step however small the
+    gradient, which on a noise-free coordinate (the rates, whose learned spread is a few 1e-5)
+    is many standard deviations, and the diffusion would widen to that jitter.
 
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` if the loss becomes non-finite or grows above
     ``explode_factor`` times its first value in magnitude (plus 1e3), before the optimiser step that
@@ -277,35 +278,44 @@ def fit_model(
     best, best_state, waited = math.inf, None, 0
     from_newest = round(recent_share * batch_size) if newest is not None else 0
     average = AveragedModel(sde, multi_avg_fn=get_ema_multi_avg_fn(average_decay)) if average_decay > 0 else None
-    for step in bar:
-        if data is None:
-            batch = buffer.sample(batch_size)
-        else:
-            rows = torch.randint(data.shape[0], (batch_size - from_newest,), device=data.device)
-            if from_newest:
-                rows = torch.cat([rows, newest[torch.randint(newest.numel(), (from_newest,), device=data.device)]])
-            batch = data[rows]
-        out = loss(batch)
-        value = out["loss_model_nll"]
-        v = guarded_step(optimizer, value, guard, step)
-        if scheduler is not None:
-            scheduler.step()
-        if average is not None:
-            average.update_parameters(sde)
-        result.nll.append(v)
-        if progress:
-            bar.set_postfix(nll=f"{v:.3f}", refresh=False)
-        if heldout is not None and (step + 1) % eval_every == 0:
-            weights = None if average is None else average.module.state_dict()  # what is measured and kept: the average, if any
-            score = _heldout_score(loss, heldout, weights)
-            result.heldout_nll.append(score)
-            if score < best:
-                best, best_state, waited = score, copy.deepcopy(sde.state_dict() if weights is None else weights), 0
+    # with least squares the linear path is held during the steps: Adam would move each of its weights by about the
+    # learning rate per step, and the diffusion would widen to that jitter before the last solve undoes it
+    held = [q for q in sde.drift_skip.parameters() if q.requires_grad] if linear_least_squares else []
+    for q in held:
+        q.requires_grad_(False)
+    try:
+        for step in bar:
+            if data is None:
+                batch = buffer.sample(batch_size)
             else:
-                waited += 1
-                if waited >= patience:
-                    result.stopped_at = step + 1
-                    break
+                rows = torch.randint(data.shape[0], (batch_size - from_newest,), device=data.device)
+                if from_newest:
+                    rows = torch.cat([rows, newest[torch.randint(newest.numel(), (from_newest,), device=data.device)]])
+                batch = data[rows]
+            out = loss(batch)
+            value = out["loss_model_nll"]
+            v = guarded_step(optimizer, value, guard, step)
+            if scheduler is not None:
+                scheduler.step()
+            if average is not None:
+                average.update_parameters(sde)
+            result.nll.append(v)
+            if progress:
+                bar.set_postfix(nll=f"{v:.3f}", refresh=False)
+            if heldout is not None and (step + 1) % eval_every == 0:
+                weights = None if average is None else average.module.state_dict()  # what is measured and kept: the average, if any
+                score = _heldout_score(loss, heldout, weights)
+                result.heldout_nll.append(score)
+                if score < best:
+                    best, best_state, waited = score, copy.deepcopy(sde.state_dict() if weights is None else weights), 0
+                else:
+                    waited += 1
+                    if waited >= patience:
+                        result.stopped_at = step + 1
+                        break
+    finally:
+        for q in held:
+            q.requires_grad_(True)
     if result.stopped_at is not None:
         sde.load_state_dict(best_state)
     elif average is not None:
