@@ -753,3 +753,4 @@ def test_fit_model_with_linear_least_squares_ends_on_the_least_squares_linear_pa
                 sde.fit_linear_path(s, a, s2, dt=0.1)
                 assert torch.allclose(sde.drift(s, a), before, atol=1e-5)
     assert errors[True] < 0.1 * errors[False], errors
+    assert all(q.requires_grad for q in sde.drift_skip.parameters()), "the linear path is held during the steps only"
