@@ -404,7 +404,7 @@ class NeuralSDE(nn.Module):
         return torch.maximum(torch.minimum(state, self.clamp_high), self.clamp_low)
 
     def _state_input(self, state: torch.Tensor) -> torch.Tensor:
-        """What the networks read of ``state``: the clamped normalised state (only the frame's kept coordinates, where it keeps some), the angles as ``sin`` there and ``cos`` appended, then the frame's features."""
+        """What the networks read of ``state``: the clamped normalised state (only the frame's kept coordinates, where it keeps some), the angles as ``sin`` there and ``cos`` appended, then the frame's features and its linear features (which only the linear path reads)."""
         clamped = self._clamped(state)
         s = self.state_norm(clamped)
         if self.input_clip is not None:
