@@ -518,18 +518,15 @@ class NeuralSDE(nn.Module):
         inputs = torch.cat((s, a, torch.ones_like(s[..., :1])), dim=-1).double().cpu()
         rest = (target - self._network_share(s, a)).double().cpu()
 
-        def lstsq(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-            return torch.linalg.lstsq(x, y, driver="gelsd").solution
-
-        if self._linear_reads is None:
-            solution = lstsq(inputs, rest)
-        else:                                                          # each group of coordinates from the inputs it reads (and the bias)
-            reads = torch.cat((self._linear_reads, torch.ones_like(self._linear_reads[:, :1])), dim=-1).cpu()
-            solution = torch.zeros(*rest.shape[:-2], inputs.shape[-1], self.state_dim, dtype=rest.dtype)
-            for pattern in torch.unique(reads, dim=0):
-                rows = (reads == pattern).all(-1).nonzero().squeeze(-1)
-                columns = pattern.nonzero().squeeze(-1)
-                solution[..., columns[:, None], rows] = lstsq(inputs[..., columns], rest[..., rows])
+        # each group of coordinates from the inputs it reads and the bias (without linear_reads: one group, every input)
+        reads = torch.ones(self.state_dim, inputs.shape[-1], dtype=torch.bool)
+        if self._linear_reads is not None:
+            reads[:, :-1] = self._linear_reads.cpu()
+        solution = torch.zeros(*rest.shape[:-2], inputs.shape[-1], self.state_dim, dtype=rest.dtype)
+        for pattern in torch.unique(reads, dim=0):
+            rows = (reads == pattern).all(-1).nonzero().squeeze(-1)
+            columns = pattern.nonzero().squeeze(-1)
+            solution[..., columns[:, None], rows] = torch.linalg.lstsq(inputs[..., columns], rest[..., rows], driver="gelsd").solution
         if self._free_mask is not None:                                # the prior's coordinates: no linear path
             solution = solution * self._free_mask.double().cpu()
         solution = solution.to(target)

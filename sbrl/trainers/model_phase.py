@@ -248,26 +248,18 @@ def fit_model(
         if recent_share > 0 and recent > 0:
             newest = (position >= len(buffer) - recent).nonzero().squeeze(-1)
             newest = newest if newest.numel() else None
-    if refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted)):
+    fit_norms = refit_normalization or (refit_normalization is None and not bool(sde.normalization_fitted))
+    training = None  # the training transitions (s, a, s'), read once where the normalisation or the least squares needs them
+    if fit_norms or linear_least_squares:
         everything: TensorDictBase = buffer[:] if data is None else data
-        sde.fit_normalization(
-            loss.get_input(everything, "observation"), loss.get_input(everything, "action"),
-            loss.get_input(everything, "next_observation"), loss.dt, state_box=state_box, action_box=action_box,
-            clamp_box=clamp_box,
-        )
+        training = tuple(loss.get_input(everything, key) for key in ("observation", "action", "next_observation"))
+    if fit_norms:
+        sde.fit_normalization(*training, loss.dt, state_box=state_box, action_box=action_box, clamp_box=clamp_box)
     elif refit_state_input:
         seen = buffer[:] if data is None else data if heldout is None else torch.cat([data, heldout])
         sde.refit_state_normalization(loss.get_input(seen, "observation"))
-    training: TensorDictBase = buffer[:] if data is None else data
-
-    def solve_linear_path() -> None:
-        sde.fit_linear_path(
-            loss.get_input(training, "observation"), loss.get_input(training, "action"),
-            loss.get_input(training, "next_observation"), loss.dt,
-        )
-
     if linear_least_squares:
-        solve_linear_path()
+        sde.fit_linear_path(*training, loss.dt)
     if optimizer is None:
         optimizer = torch.optim.Adam(sde.parameters(), lr=lr)
     result = FitResult()
@@ -321,6 +313,6 @@ def fit_model(
     elif average is not None:
         sde.load_state_dict(average.module.state_dict())
     if linear_least_squares:
-        solve_linear_path()
+        sde.fit_linear_path(*training, loss.dt)
     result.mse, result.pred_std = float(out["model_mse"]), float(out["model_pred_std"])
     return result
