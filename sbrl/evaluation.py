@@ -165,8 +165,8 @@ def c_martingale_bound(eta: float, c: float, horizon: int, lam_u: float, unseen:
 
 
 BOUND_ASSUMPTIONS = {
-    "practical": "the paper's headline: needs the real system run without noise (a simulator) for Delta; "
-                 "the barrier is checked at sampled and imagined states only",
+    "practical": "the paper's practical bound 1 - max B over the imagined states: can exceed the truth (the known "
+                 "answers); needs the real system run without noise (a simulator) for Delta",
     "ville": "needs B to be a supermartingale outside Su (reported only where the measured c T is within tolerance); "
              "less the unseen allowance",
     "c_martingale": "Kushner's finite-horizon bound with the measured largest increase c per step, less the unseen "
@@ -181,8 +181,8 @@ class PracticalBound:
 
     ``ville`` is ``None`` where its condition fails (``conditions["ville"]`` says why);
     ``vacuous[name]`` is the reason a bound carries no information (S0 meets the enlarged Su, max B
-    reaches lam_u, the bound is 0), else ``None``; ``headline`` names the bound to report first,
-    ``assumptions`` what each one assumes and ``synthesis`` how the barrier was made where it was
+    reaches lam_u, the bound is 0), else ``None``; ``headline`` names the bound to report first (the
+    c-martingale bound: sound under its stated assumptions, unlike the practical one), ``assumptions`` what each one assumes and ``synthesis`` how the barrier was made where it was
     not retrained (:func:`~sbrl.certificates.grid_lower_bound`).
     """
 
@@ -200,12 +200,18 @@ class PracticalBound:
     valid: dict = field(default_factory=dict)
     conditions: dict = field(default_factory=dict)
     vacuous: dict = field(default_factory=dict)
-    headline: str = "practical"
+    headline: str = "c_martingale"
     assumptions: dict = field(default_factory=lambda: dict(BOUND_ASSUMPTIONS))
     synthesis: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def headline_value(self) -> float:
+        """The value of the bound named by ``headline`` (0 where that bound is withheld)."""
+        value = getattr(self, self.headline)
+        return 0.0 if value is None else float(value)
 
 
 class SampledConditions(NamedTuple):
@@ -298,7 +304,7 @@ def practical_lower_bound(
     can start or pass where no sample was (on ``sde2d`` with the true dynamics, a fresh barrier's
     c-martingale bound read 0.99987 for a policy whose true safe probability is 0.99984: its runs
     enter Su near step 90, where none of 200 imagined runs went). The practical bound is the paper's
-    and stays as it defines it.
+    and stays as it defines it; it can read above the truth, so ``headline`` is the c-martingale bound.
     """
     delta, enlarged = enlarged_by_delta(env, model_env, policy, seed)
     # a barrier pinned to 1 on Su is pinned on the enlarged Su instead
@@ -313,7 +319,7 @@ def practical_lower_bound(
 
 def barrier_bounds(
     barrier, model_env, policy, delta, episodes: int = 200, seed: int = 0, expectation=None, safe_rate: float | None = None,
-    supermartingale_tolerance: float = 1e-3, headline: str = "practical", synthesis: dict | None = None,
+    supermartingale_tolerance: float = 1e-3, headline: str = "c_martingale", synthesis: dict | None = None,
 ) -> PracticalBound:
     """The bounds of a given barrier under ``model_env`` (Su already enlarged by ``delta``): what :func:`practical_lower_bound` reports after its retraining.
 

@@ -3,8 +3,8 @@
     sbrl-table multirun/train/2026-12-15_10-00-00 results/train      # any number of directories
     sbrl-table results/train --csv table.csv --png sample_efficiency.png   # also the CSV and the plot
 
-Rows: s_e, 1 - eta (the soft barrier's practical bound, which needs a simulator), the data-only
-bound, J and the real episodes that entered Su while the method learned; s_e and J at equal
+Rows: s_e, the soft barrier's headline bound (the c-martingale bound), 1 - eta (the paper's
+practical bound, which can exceed the truth), the data-only bound (no simulator), J and the real episodes that entered Su while the method learned; s_e and J at equal
 real-step budgets (1x, 5x and 20x the soft barrier's real steps on that system: the last
 training-time evaluation within the budget) and the real steps to the first training-time
 evaluation with s_e >= 99.9%; columns: the systems; one line per method with mean (std) over seeds,
@@ -29,7 +29,8 @@ from pathlib import Path
 SYSTEM_ORDER = ("sde2d", "cartpole", "rocket", "quadrotor")
 ALGO_ORDER = ("soft_barrier", "soft_barrier[ensemble of 5]", "soft_barrier[known model]", "ppo_lag", "ppo_lag[cost <= 0]", "focops", "ppo", "reference")
 METRICS = (
-    ("s_e", "safe_rate", 100.0, "%"), ("1 - eta", "practical_bound", 100.0, "%"), ("data-only bound", "data_only", 100.0, "%"),
+    ("s_e", "safe_rate", 100.0, "%"), ("bound (c-martingale)", "headline", 100.0, "%"),
+    ("1 - eta (paper's; can exceed the truth)", "practical_bound", 100.0, "%"), ("data-only bound", "data_only", 100.0, "%"),
     ("J", "return_mean", 1.0, ""),
 )
 BUDGETS = (1, 5, 20)            # multiples of the soft barrier's real steps on a system
@@ -70,6 +71,8 @@ def cumulative_unsafe(run: dict) -> list[tuple[int, int]]:
 
 
 def _value(run: dict, field: str):
+    if field == "headline":  # the fixed rule: the c-martingale bound (runs written before headline_bound carry it in bound)
+        return run.get("headline_bound", (run.get("bound") or {}).get("c_martingale"))
     if field == "data_only":
         return (run.get("data_only_bound") or {}).get("bound")
     return run.get(field)

@@ -208,9 +208,9 @@ def format_summary(metrics: dict) -> str:
 
         ville = f"{100 * b['ville']:.1f}%  {flag('ville')}" if b.get("ville") is not None else b.get("conditions", {}).get("ville", "null")
         rows += [
-            ("1 - eta (practical)", f"{100 * b['practical']:.1f}%  {flag('practical')}  (headline: needs a simulator for Delta)"),
+            ("c-martingale bound", f"{100 * b['c_martingale']:.1f}%  {flag('c_martingale')}  (headline; c={b['c']:.2g}, less {b.get('unseen', 0.0):.2g} unseen)"),
             ("Ville 1 - eta/lam_u", ville),
-            ("c-martingale bound", f"{100 * b['c_martingale']:.1f}%  {flag('c_martingale')}  (c={b['c']:.2g}, less {b.get('unseen', 0.0):.2g} unseen)"),
+            ("1 - eta (paper's)", f"{100 * b['practical']:.1f}%  {flag('practical')}  (can exceed the truth: docs/certificates.md)"),
             ("Delta", ", ".join(f"{d:.3f}" for d in b["delta"])),
         ]
     if "data_only_bound" in metrics:

@@ -489,7 +489,7 @@ def test_ville_is_null_where_the_supermartingale_condition_fails_and_vacuous_bou
                                   episodes=20, batch_size=128, seed=0, safe_rate=0.0)
     assert bound.c * bound.horizon > 1e-3
     assert bound.ville is None and "not a supermartingale" in bound.conditions["ville"]
-    assert "ville" not in bound.valid and bound.headline == "practical" and set(bound.assumptions) == {"practical", "ville", "c_martingale"}
+    assert "ville" not in bound.valid and bound.headline == "c_martingale" and set(bound.assumptions) == {"practical", "ville", "c_martingale"}
     assert bound.vacuous["practical"] is not None and bound.practical == 0.0
 
 

@@ -69,6 +69,8 @@ def test_smoke_run_writes_metrics_logs_checkpoint_and_plots(tmp_path):
     assert {"collection", "model", "barrier", "policy", "evaluation", "final_measurement"} <= set(saved["timing"]["phases"])
     assert 0 <= saved["safe_rate"] <= 1 and saved["safe_rate_ci"][0] <= saved["safe_rate"] <= saved["safe_rate_ci"][1]
     assert {"practical", "c_martingale", "delta", "valid"} <= set(saved["bound"])
+    # the headline is the sound bound, not the paper's practical one (which can exceed the truth)
+    assert saved["bound"]["headline"] == "c_martingale" and saved["headline_bound"] == saved["bound"]["c_martingale"]
     assert saved["config"]["env"]["real"]["name"] == "sde2d" and saved["timing"]["train_seconds"] > 0
     for name in ("trajectories.png", "barrier.png", "curves.png"):
         assert (tmp_path / name).stat().st_size > 1000

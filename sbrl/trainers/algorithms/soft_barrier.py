@@ -122,6 +122,7 @@ class SoftBarrierRun(TrainingRun):
         diagnostics = {k: [finite(v) for v in vs] for k, vs in history.items() if k.startswith("model/")}
         return {
             "bound": {k: (finite(v) if isinstance(v, float) else v) for k, v in bound.as_dict().items()},
+            "headline_bound": bound.headline_value,
             "practical_bound": bound.practical,
             **certificates,
             "model_diagnostics": diagnostics,  # per iteration: the fitted and held-out NLL, Delta under the current policy

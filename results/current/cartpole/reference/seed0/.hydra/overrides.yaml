@@ -1,4 +1,0 @@
-- env=cartpole
-- algo=reference
-- seed=0
-- progress=false

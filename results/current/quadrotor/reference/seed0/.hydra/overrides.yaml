@@ -1,4 +1,0 @@
-- env=quadrotor
-- algo=reference
-- seed=0
-- progress=false

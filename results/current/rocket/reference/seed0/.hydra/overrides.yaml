@@ -1,4 +1,0 @@
-- env=rocket
-- algo=reference
-- seed=0
-- progress=false

@@ -1,4 +1,0 @@
-- env=sde2d
-- algo=reference
-- seed=0
-- progress=false

@@ -1,4 +1,0 @@
-- env=cartpole
-- algo=focops
-- seed=0
-- progress=false

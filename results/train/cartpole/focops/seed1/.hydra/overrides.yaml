@@ -1,4 +1,0 @@
-- env=cartpole
-- algo=focops
-- seed=1
-- progress=false

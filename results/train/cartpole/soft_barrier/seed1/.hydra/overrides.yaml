@@ -1,4 +1,0 @@
-- env=cartpole
-- algo=soft_barrier
-- seed=1
-- progress=false

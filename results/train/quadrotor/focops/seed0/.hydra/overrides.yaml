@@ -1,4 +1,0 @@
-- env=quadrotor
-- algo=focops
-- seed=0
-- progress=false

@@ -1,4 +1,0 @@
-- env=quadrotor
-- algo=ppo_lag
-- seed=0
-- progress=false

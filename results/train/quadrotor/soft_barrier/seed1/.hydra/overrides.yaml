@@ -1,4 +1,0 @@
-- env=quadrotor
-- algo=soft_barrier
-- seed=1
-- progress=false

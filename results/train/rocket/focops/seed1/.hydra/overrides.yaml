@@ -1,4 +1,0 @@
-- env=rocket
-- algo=focops
-- seed=1
-- progress=false

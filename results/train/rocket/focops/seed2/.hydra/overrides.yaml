@@ -1,4 +1,0 @@
-- env=rocket
-- algo=focops
-- seed=2
-- progress=false

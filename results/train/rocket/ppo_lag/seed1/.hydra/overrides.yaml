@@ -1,4 +1,0 @@
-- env=rocket
-- algo=ppo_lag
-- seed=1
-- progress=false

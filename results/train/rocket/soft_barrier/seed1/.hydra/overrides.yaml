@@ -1,4 +1,0 @@
-- env=rocket
-- algo=soft_barrier
-- seed=1
-- progress=false

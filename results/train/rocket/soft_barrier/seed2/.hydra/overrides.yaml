@@ -1,4 +1,0 @@
-- env=rocket
-- algo=soft_barrier
-- seed=2
-- progress=false

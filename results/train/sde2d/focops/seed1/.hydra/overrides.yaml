@@ -1,4 +1,0 @@
-- env=sde2d
-- algo=focops
-- seed=1
-- progress=false

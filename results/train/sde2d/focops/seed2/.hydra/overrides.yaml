@@ -1,4 +1,0 @@
-- env=sde2d
-- algo=focops
-- seed=2
-- progress=false

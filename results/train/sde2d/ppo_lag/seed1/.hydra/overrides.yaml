@@ -1,4 +1,0 @@
-- env=sde2d
-- algo=ppo_lag
-- seed=1
-- progress=false

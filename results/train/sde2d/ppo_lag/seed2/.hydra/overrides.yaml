@@ -1,4 +1,0 @@
-- env=sde2d
-- algo=ppo_lag
-- seed=2
-- progress=false

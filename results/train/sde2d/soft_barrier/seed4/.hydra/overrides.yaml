@@ -1,4 +1,0 @@
-- env=sde2d
-- algo=soft_barrier
-- seed=4
-- progress=false
