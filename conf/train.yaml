@@ -13,8 +13,7 @@ defaults:
 # ---- run ----
 seed: 0                     # seeds everything: networks, real data, model noise, evaluations
 device: cpu                 # where the envs, networks and buffers live (cpu, cuda, cuda:1, ...)
-threads: 1                  # torch.set_num_threads for the run (null: torch's default). sde2d's small networks train
-                            # faster on one thread: 104 s against 140 s with two on this 2-core machine
+threads: 1                  # torch.set_num_threads for the run (null: torch's default)
 progress: true              # tqdm bar of the trainer (s_e and eta in its description)
 plots: true                 # trajectories.png, barrier.png, curves.png in the run directory
 logger:                     # fields of TorchRL's CSVLoggerConfig / TensorboardLoggerConfig / WandbLoggerConfig

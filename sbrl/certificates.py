@@ -326,10 +326,9 @@ def grid_lower_bound(
 
     What it assumes: a 2-D state space and the model's one-step Gaussian step (what every bound
     here measures c under). What it buys: the grid's barrier is a supermartingale across the jumps of
-    the probability of reaching Su, which a network cannot be: on ``sde2d`` with the true dynamics
-    and a policy that is 95% safe, the c-martingale bound of a fresh network is 0 and the grid's
-    0.857 (``tests/test_known_answer_bounds.py``). Cost: a grid fine enough for that (the default
-    spacing 0.005 where the runs go, 383,080 nodes) took about 50 s on one core and 4.2 GB.
+    the probability of reaching Su, which a network cannot be (the known answers of
+    docs/certificates.md). Cost: memory and time grow with the number of nodes (see
+    :meth:`~sbrl.modules.GridBarrier.from_value_iteration`).
 
     Example:
         >>> from sbrl.envs import KnownModelEnv, make

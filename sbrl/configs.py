@@ -169,9 +169,7 @@ class SoftBarrierNetworks:
     # projects its states as the system does (the unit quaternion; SDEModelEnv's project); false: all learned
     model_kinematics: bool = False
     # true: with model_kinematics, the likelihood scores the step mean projected as the model env steps (the unit
-    # quaternion; SDEModelLoss's project), so the drift need not learn the renormalisation; false: the plain step mean.
-    # Opt-in: on quadrotor seeds 0-2 it cost J (-973.6 / -937.9 / -947.7 against -935.8 / -935.9 / -938.3), on rocket
-    # (with algo.init_random_batches=3) it kept every new batch's NLL at -24 or below and J fell to -139 / -129 / -150 (README)
+    # quaternion; SDEModelLoss's project), so the drift need not learn the renormalisation; false: the plain step mean
     model_project_likelihood: bool = False
     # true: the model's networks read sin and cos of the system's angles (ControlSystem.angle_coordinates,
     # cartpole's theta) in place of the raw angle, so the model is periodic in them (NeuralSDE's angles)

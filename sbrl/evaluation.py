@@ -301,9 +301,7 @@ def practical_lower_bound(
     ``conditions``), and a bound is flagged ``vacuous`` where S0 meets the enlarged Su, max B over the
     imagined states reaches lam_u, or it is 0. Ville's and the c-martingale bound subtract ``unseen``
     (:class:`SampledConditions`, 95% confidence): their eta and c are maxima over samples, and a run
-    can start or pass where no sample was (on ``sde2d`` with the true dynamics, a fresh barrier's
-    c-martingale bound read 0.99987 for a policy whose true safe probability is 0.99984: its runs
-    enter Su near step 90, where none of 200 imagined runs went). The practical bound is the paper's
+    can start or pass where no sample was (docs/certificates.md). The practical bound is the paper's
     and stays as it defines it; it can read above the truth, so ``headline`` is the c-martingale bound.
     """
     delta, enlarged = enlarged_by_delta(env, model_env, policy, seed)

@@ -1,7 +1,7 @@
 """``sbrl-table DIR...``: the paper's Table 1 from the ``metrics.json`` files of sbrl-train runs.
 
-    sbrl-table multirun/train/2026-12-15_10-00-00 results/train      # any number of directories
-    sbrl-table results/train --csv table.csv --png sample_efficiency.png   # also the CSV and the plot
+    sbrl-table results multirun/train/<date>        # any number of directories
+    sbrl-table results --csv table.csv --png sample_efficiency.png   # also the CSV and the plot
 
 Rows: s_e, the soft barrier's headline bound (the c-martingale bound), 1 - eta (the paper's
 practical bound, which can exceed the truth), the data-only bound (no simulator), J and the real episodes that entered Su while the method learned; s_e and J at equal

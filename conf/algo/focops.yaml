@@ -21,11 +21,7 @@ loss:                       # sbrl.objectives.FOCOPSLoss
 
 ppo:
   epochs: 10
-  # FOCOPS keeps the reference code's rate and KL stop and a large minibatch: at minibatch 256 it collapses on
-  # cartpole within one epoch and stays saturated (KL 0.76 at batch 10 with lr 1e-3, J -349 -> -10,336; KL 0.69 at
-  # batch 6 with lr 3e-4, J -415 -> -6,933; without the KL stop KL 3.2 at batch 4); at 4096 it does not
-  # (J -709 -> -267 in 40 batches; results/experiments/focops_cartpole_*)
-  minibatch_size: 4096
+  minibatch_size: 4096      # the reference code's rate and KL stop, with a large minibatch
   lr: 3.0e-4
   max_grad_norm: 0.5
   target_kl: 0.02

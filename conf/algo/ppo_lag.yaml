@@ -1,6 +1,5 @@
-# PPO-Lagrangian (section 6 of the method spec): OmniSafe's PPOLag defaults, the paper's constraint, except
-# the batch structure (64 envs x many iterations), minibatch 256, lr 1e-3 and no KL stop: at OmniSafe's
-# minibatch 4096 / lr 3e-4 even unconstrained PPO never balances the cartpole (results/experiments/ppo_cartpole_*).
+# PPO-Lagrangian (section 6 of the method spec): OmniSafe's PPOLag defaults and the paper's constraint, except
+# the batch structure (64 envs x many iterations), minibatch 256, lr 1e-3 and no KL stop.
 name: ppo_lag
 num_envs: ${env.real.batch_size}   # parallel envs: a batch is one soft-barrier iteration's real trajectories
 iterations: ${sbrl_mul:20,${env.iterations}}  # batches: 20x the soft barrier's real env steps on the same system
@@ -25,7 +24,7 @@ ppo:                        # sbrl.trainers.cmdp_stepper.PPOSizes
   minibatch_size: 256
   lr: 1.0e-3
   max_grad_norm: 0.5
-  target_kl: null           # KL early stop (null: every epoch runs); results/experiments/ppo_cartpole_*
+  target_kl: null           # KL early stop (null: every epoch runs)
   gamma: 0.99
   gae_lambda: 0.95
   value_scale: 1.0          # the critics learn returns / value_scale (advantages are put back in the signals' units)

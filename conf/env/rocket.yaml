@@ -11,5 +11,4 @@ real:
   overrides: {}             # system constructor overrides: +env.real.overrides.position_noise=0.2 (the + adds a key)
 
 iterations: 24              # the soft barrier's outer iterations: with real.batch_size, the real-data budget
-                            # that the baselines' batches are sized by (algo/ppo_lag.yaml, algo/focops.yaml);
-                            # 61,440 real steps: the soft barrier's J -165.3 / -111.2 / -133.1 after 16, -108.8 / -108.8 / -109.9 after 24
+                            # that the baselines' batches are sized by (algo/ppo_lag.yaml, algo/focops.yaml)

@@ -1,10 +1,9 @@
 # @package _global_
-# The guided phase (sbrl.trainers.guide_phase.GuideConfig) that finds cartpole's safe swing, and the
-# loop it was measured with (README: results, cartpole):
+# The guided phase (sbrl.trainers.guide_phase.GuideConfig) with the known model on cartpole:
 #   sbrl-train env=cartpole algo.model=known +guide=cartpole_swing seed=0
-# a plan 0.6 outside Su (x >= -0.15), solved again with the forces within +-14, the velocities kept in
-# S's box, tracked with theta's weight 30 and distilled at the first iteration; then 3 iterations of
-# the policy phase at a tenth of its rate
+# a plan `clearance` outside Su, solved again with the forces within `action_share` of their range and
+# the velocities kept in S's box, tracked by time-varying LQR and distilled at the first iteration; then
+# the policy phase at a tenth of its rate.
 algo:
   guide:
     iterations: [0]

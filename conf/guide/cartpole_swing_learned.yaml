@@ -1,22 +1,12 @@
 # @package _global_
-# The guided phase with the learned model on cartpole (README: results, cartpole):
+# The guided phase with the learned model on cartpole (the command behind results/cartpole/soft_barrier):
 #   sbrl-train env=cartpole +guide=cartpole_swing_learned seed=0
-# the first batch of uniformly random forces fits the first model (the kinematics prior; the
-# beta-NLL, beta 0.5, so that the model fits its mean where the swing is fast instead of widening
-# its diffusion); the plan through it (as in cartpole_swing: 0.6 outside Su, forces within +-14,
-# the velocities in S's box) is held at the model's equilibrium from its first step within 0.1 of
-# S's half-widths of it (the first models' plans reach the upright, swing out and come back), and
-# its tracker collects the next eight real batches, its forces perturbed by 0, 2.5, 5 and 10% of
-# their half-range twice over; a tracked batch with more than 10% of its episodes unsafe drops the
-# plan and plans again through the model refitted on it (twice at most); at the last iteration the
-# tracker is solved again along the plan through the refitted model, and the policy (width 256) is
-# fitted to its forces at the real states (relabelled) and at the states of its safe imagined runs
-# (2,000 per share); no policy phase follows (with the learned model it traded the swing away), and
-# the last policy is the one reported. The loop's barrier, pinned to 1 on Su, rests with the policy
-# until the fit and then trains on the fitted policy, for the data-only bound. Seeds 0, 1, 2: 100.0%
-# safe, balanced in 100% of runs, J -57.5 / -139.6 / -138.3, practical bounds 100.0% (Ville and
-# c-martingale 98.5%), data-only bounds 98.4% (no simulator), all valid, 716 / 697 / 833 s (two runs
-# side by side, 1 thread each; 2026-12-22)
+# A random first batch fits the first model (kinematics prior, beta-NLL); the plan through it is held at
+# the model's equilibrium once within `hold_within` of it; the plan's tracker collects the next
+# len(label_noise) real batches with its forces perturbed by those shares; a tracked batch with more than
+# `replan_above` of its episodes unsafe drops the plan and plans again (at most `replans` times); at the
+# last iteration the policy is fitted to the tracker's forces at the real states and at the states of its
+# safe imagined runs. No policy phase follows; the last policy is reported. Keys: GuideConfig.
 algo:
   init_random_batches: 1
   networks:

@@ -1,7 +1,7 @@
 # @package _global_
-# the soft barrier's loop on cartpole (what differs from sde2d's defaults)
+# the soft barrier's loop on cartpole (what differs from the defaults)
 algo:
   policy:
-    lie_states: null              # every imagined state, as in the committed runs (the subsample is measured on sde2d only)
+    lie_states: null              # the supermartingale term at every imagined state
   loop:
     policy_lr: 1.0e-3

@@ -1,7 +1,7 @@
 """The hand-written controller a control engineer would try first on each system, as a TorchRL policy module.
 
 They are the bar a learned policy must clear, and the data source of the model benchmarks. Their
-s_e and J (10,000 real runs, ``python benchmarks/reference_controllers.py``) are in the README.
+s_e and J over 10,000 real runs are printed by ``python benchmarks/reference_controllers.py``.
 
 * ``sde2d``: the discrete LQR of the linearisation at the origin, Q = diag(1, 1.5), R = 0.03
   (the weight on s2 keeps the stabiliser below Su).

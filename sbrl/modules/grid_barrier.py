@@ -221,11 +221,9 @@ class GridBarrier(TensorDictModule):
         the iterate's own supermartingale defect is of this order), the cells and jump cells, the
         seconds and whether it converged.
 
-        ``axes`` default to :meth:`axes_for` of the model's spec at spacing 0.05; the measured
-        numbers of ``tests/test_known_answer_bounds.py`` need 0.005 where the runs go. Memory and
-        time grow with the nodes times the stencil's lattice points ((m1 - 1)(m2 - 1) per node: 16
-        at 5 x 5) times the rule's points times 4, 8 bytes each: 379,375 nodes (sde2d, the 16-point
-        rule) peaked at 4.2 GB and took 46-50 s on one core. Raises ``ValueError`` on
+        ``axes`` default to :meth:`axes_for` of the model's spec at spacing 0.05. Memory and time
+        grow with the nodes times the stencil's lattice points ((m1 - 1)(m2 - 1) per node: 16 at
+        5 x 5) times the rule's points times 4, 8 bytes each. Raises ``ValueError`` on
         a state space that is not 2-D or bad sizes.
 
         Example:

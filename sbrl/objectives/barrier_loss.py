@@ -70,7 +70,7 @@ class BarrierLoss(KeyedInputs, LossModule):
             (imagined or replayed states past the boundary), not only the uniform Su samples. Where
             Su is large (cartpole: x <= -0.75 with every other coordinate free) its uniform samples
             rarely fall where the policy's runs cross, and the lie term then drives B towards 0 in
-            that part of Su (lam_u of 0.001-0.02 on cartpole with the exact model), so the policy's
+            that part of Su, so the policy's
             runs into Su go unpenalised. Default ``False``.
         initial_loss (str): ``"linear"`` (default): ``B`` on S0, the paper's term; ``"log"``:
             ``-log(1 - B)`` (the softplus of the barrier's logit), which equals B where B is small

@@ -46,10 +46,8 @@ class SDEModelLoss(KeyedInputs, LossModule):
     coordinate's NLL weighted by its predicted variance to the power ``beta``, the weight held
     fixed in the gradient. The plain NLL scales the mean's gradient by ``1 / g^2``, so where the
     model is wrong it can widen ``g`` instead of moving its mean, and the mean there stops
-    learning; ``beta = 1`` gives the mean the squared error's gradient. On cartpole's swing (the
-    learned model after nine batches) the plain NLL left a one-step error of 0.72 in x_dot where
-    the real system has no noise on x_dot at all, with a predicted std of 0.88 there against 0.002
-    at rest (README). :meth:`nll` (the held-out score) stays the plain NLL.
+    learning; ``beta = 1`` gives the mean the squared error's gradient. :meth:`nll` (the held-out
+    score) stays the plain NLL.
 
     Returns a tensordict with ``loss_model_nll`` and detached diagnostics ``model_mse`` (one-step
     mean squared error of the mean prediction) and ``model_pred_std`` (mean predicted step std).
@@ -69,9 +67,8 @@ class SDEModelLoss(KeyedInputs, LossModule):
             the rigid bodies' unit quaternion), applied to the step's mean before the likelihood, as
             :class:`~sbrl.envs.SDEModelEnv` (``project=``) applies it to the imagined states. Without
             it the drift must learn the renormalisation's second-order part (``O(dt^2 |w|^2)`` on
-            the quaternion, which has no noise), and where the policy turns faster than the data did,
-            the quaternion's tiny predicted std made the NLL of rocket's first policy batch 332.7
-            (71 to 109 nats per quaternion coordinate; README, results: rocket). Default ``None``.
+            the quaternion, which has no noise, and where the policy turns faster than the data did the
+            quaternion's tiny predicted std makes that error cost many nats). Default ``None``.
 
     Example:
         >>> from sbrl.modules import NeuralSDE

@@ -105,8 +105,7 @@ def fit_barrier(
     over the ``steps`` (``torch.optim.lr_scheduler.CosineAnnealingLR``), and restores
     it afterwards, so an optimizer passed in keeps its rate. A fit whose result is read (the
     evaluator's retrained barrier) should anneal: under a heavy lie weight the constant rate leaves
-    the barrier oscillating (on the closed-form 1-D test, 1 - bound 0.40 to 0.55 against a truth of
-    0.37 at 500-step intervals; annealed, within 0.022 of it on three seeds).
+    the barrier oscillating.
 
     Raises :class:`~sbrl.trainers.common.TrainingDivergedError` before applying a step whose loss is
     non-finite or above ``explode_factor`` times the first one (plus 1e3).

@@ -44,8 +44,7 @@ class PPOSizes:
     """The on-policy update's sizes: ``epochs`` passes over each batch in minibatches, Adam, KL early stop.
 
     ``target_kl=None`` switches the early stop off (every epoch runs): the default of ``algo=ppo``
-    and ``ppo_lag``, with which PPO balances the cartpole (``results/experiments/ppo_cartpole_*``);
-    ``algo=focops`` keeps its stop at 0.02 (without it FOCOPS collapses there).
+    and ``ppo_lag``; ``algo=focops`` keeps its stop at 0.02.
     """
 
     epochs: int = 10

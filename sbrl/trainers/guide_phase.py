@@ -30,7 +30,7 @@ class GuideConfig:
     the centre of S0 that keeps ``clearance`` outside Su, tracks it by time-varying LQR and
     distils the tracker into the policy on imagined runs with injected noise (DART). It finds what
     backpropagation from a random policy does not: on cartpole the swing that lets the pole fall
-    away from Su before catching it (the README's results). It spends no real step: the plan, the
+    away from Su before catching it. It spends no real step: the plan, the
     tracker and the distillation all run on the model.
 
     Args:
@@ -46,14 +46,10 @@ class GuideConfig:
             middle, or the same with the signs swapped, whichever rollout through the model keeps
             further from Su); ``"policy"`` (the current policy's noise-free rollout through the model);
             ``"previous"`` (the last guided phase's plan, solved again at ``action_share`` only;
-            ``"push"`` the first time). SLSQP finds a local
-            optimum near its start: on cartpole ``"zero"`` stopped at J -138.6 where ``"push"``
-            reached -54.0 (700 iterations each, the exact dynamics; README).
+            ``"push"`` the first time). SLSQP finds a local optimum near its start.
         push_share, push_steps: the push of ``guess="push"``.
         bounded_states: the state coordinates the plan keeps inside S's box (``None``: all). The
-            bounds shape the solver's path too: on cartpole, with x and theta bounded as well as the
-            velocities, the first solve stopped at J -124.0 where the velocities alone gave -56.2
-            (the exact dynamics, 700 iterations).
+            bounds shape the solver's path too.
         state_weights: the tracker's Q diagonal (``None``: 1 / half-width^2 of S's box).
         hold_within: where the plan settles within this share of S's half-widths (on every
             coordinate) of the model's equilibrium nearest its slowest step in its second half,
@@ -64,9 +60,7 @@ class GuideConfig:
         hold_start: with ``hold_within``, where the hold starts: ``"settled"`` (the default), at the
             first step of the settled stretch that ends at the settle point; ``"first"``, at the
             plan's first step near the equilibrium, so that a plan that reaches the rest point,
-            leaves it and comes back is held from its first arrival (on cartpole, seed 0, the
-            learned model's plan was upright from step 27 to 53, swung out to theta -2.8 and was
-            back by step 80; the policy that imitated it balanced in 25% of real runs).
+            leaves it and comes back is held from its first arrival.
         action_weights: the tracker's R diagonal (``None``: 1 / half-range^2 of the actions).
         label_noise: the perturbations' standard deviations, as shares of the action half-range,
             one set of ``episodes`` imagined runs each.
@@ -77,11 +71,7 @@ class GuideConfig:
             the tracker's reach.
         smoothing: a norm reward (:class:`~sbrl.envs.NormReward`, ``-||z||``) is planned as
             ``-(sqrt(||z||^2 + smoothing^2) - smoothing)``, differentiable where the plan ends (z = 0);
-            0: as it is. Without it SLSQP's result on cartpole jumped with the start's last digits
-            (J -63.3 after both solves from (-0.067, -0.55) in float64, -287.1 from the same start
-            rounded to float32);
-            with 0.05 the latter gave -52.5 in the first solve and -62.4 after the second (the
-            plans' true reward).
+            0: as it is (SLSQP's result then jumps with the start's last digits).
         fit_steps, fit_batch_size, fit_lr: the behaviour-cloning fit (Adam, the rate annealed to 0).
         dagger_rounds, dagger_fit_steps, dagger_fit_lr: after the fit, rounds of DAgger in the
             model's imagination: the fitted policy's own ``episodes`` runs from S0, each state
@@ -89,10 +79,7 @@ class GuideConfig:
             force before the clip within the bounds; further out its clipped force is no
             expert's), added to the labels, and the policy fitted again from where it is
             (``dagger_fit_steps`` steps from ``dagger_fit_lr``). A state-only policy imitates a
-            time-varying tracker least well on the states it reaches itself: on cartpole (the
-            learned model, the tracker's real and imagined labels, seed 1) one round raised the
-            balanced share from 86% to 96% and lowered s_e from 100% to 98.2% (README). 0 (the
-            default): none.
+            time-varying tracker least well on the states it reaches itself. 0 (the default): none.
         policy_phase: a guided iteration also runs the loop's policy phase after it.
         distil_on: where the tracker's labelled states come from. ``"imagined"`` (the default):
             imagined runs through the model, as above, in the guided iteration itself.
@@ -102,8 +89,7 @@ class GuideConfig:
             fitted to its unperturbed actions at those batches' states after the last of them;
             the policy phase rests meanwhile. A model fitted on little data plans a tracker that
             works on the real system where the policy distilled in that model's imagination does
-            not: on cartpole, after one batch of random forces, the tracker was 100% safe and
-            balanced on real runs, the policy distilled in imagination 41% safe (README).
+            not.
             ``"both"``: as ``"real"``, and at the fit the same tracker also labels ``episodes``
             imagined runs per share through the model as refitted by then, on the tracker's
             own real runs (the labels of both are fitted together).
@@ -116,14 +102,10 @@ class GuideConfig:
             from one tracker (``False``, the default: the collecting tracker's).
         imagined_runs: with ``distil_on="both"``, which of the tracker's imagined runs label states:
             ``"all"`` (the default) or ``"safe"``, those that stay out of Su. The tracker's real runs
-            were safe where its imagined ones are not, so those are the model's errors; on
-            cartpole (the learned model, seed 1, ``hold_within=0.05``) the tracker was 26% safe
-            in the refitted model's imagination and 100% on the real system (README).
+            were safe where its imagined ones are not, so those are the model's errors.
         barrier_rests: with ``distil_on="real"`` or ``"both"``, the barrier phase rests, as the policy
             phase does, from the plan until the fit: it would otherwise train on the imagined runs of
-            a policy about to be replaced. On cartpole (the learned model, the barrier pinned to 1 on
-            Su) those runs enter Su, and the loop's barrier went to B = 1 everywhere at the second or
-            third iteration on two seeds in three, and stayed there after the fit (README). The
+            a policy about to be replaced, whose runs may enter Su and drive B to 1 everywhere. The
             fit's own iteration then trains it, from where it is, on the fitted policy. ``False``
             (the default): it trains every iteration.
         replans, replan_above: with ``distil_on="real"`` or ``"both"``, a tracked batch with more than

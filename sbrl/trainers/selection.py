@@ -24,8 +24,7 @@ class PolicySelection(TrainerHookBase):
       iteration's weights are kept; :meth:`rescore` then measures them all again under the model
       as it is at the end (fitted on all the data) with one seed for all, and takes the best by the
       same comparison. Under ``"imagined"`` each iteration is scored by its own iteration's model,
-      and the first one, fitted on one batch, is the least reliable: on rocket (learned, seed 1)
-      it saw iteration 0 as 100% safe, which was 65.8% safe in reality.
+      and the first one, fitted on one batch, is the least reliable.
 
     Registered at ``"post_steps_log"`` after a :class:`~sbrl.evaluation.SafetyEvaluationHook`,
     whose ``last`` evaluation it reads whenever that hook evaluated in the same iteration. The

@@ -57,15 +57,13 @@ class PhaseSizes:
             fitted on (inside S with ``model_data="state_space"``); ``"state_space"``: by the box of
             S and the action bounds. On the reference controllers' data the first fits markedly
             better (``benchmarks/model_quality.py``) when the networks must learn r_dot = v; with
-            the kinematics prior (``algo.networks.model_kinematics``) the second is what the
-            quadrotor's and the rocket's tunings use: a first batch of narrow spread (a quaternion component's std
-            0.008) then no longer fixes a clamp box that the later policies leave. ``"data_each_iteration"``: as ``"data"``, and
+            the kinematics prior (``algo.networks.model_kinematics``) the second keeps a first batch of
+            narrow spread from fixing a clamp box that the later policies leave. ``"data_each_iteration"``: as ``"data"``, and
             the state input's normalisation is refitted on all the replayed states (inside the
             model's region) before every later fit (``fit_model``'s ``refit_state_input``), the weights re-parametrised so that the
             model's function is unchanged (:meth:`~sbrl.modules.NeuralSDE.refit_state_normalization`):
             states beyond ``input_clip`` standard deviations of the first data are then no longer
-            clamped. Not reliable yet: on quadrotor seeds 0 and 2 and rocket seed 1 the later fits
-            got worse with it (the README's experiments).
+            clamped.
         model_heldout_share: share of the replayed transitions held out of the model's fit for
             early stopping (:func:`~sbrl.trainers.model_phase.fit_model`; 0: none, every step runs).
         model_nll_beta: the model loss's beta-NLL power (:class:`~sbrl.objectives.SDEModelLoss`'s
@@ -76,11 +74,7 @@ class PhaseSizes:
             uniform.
         model_average_decay: the decay of the moving average of the model's parameters over each
             fit, which the fit ends on (:func:`~sbrl.trainers.model_phase.fit_model`'s
-            ``average_decay``; 0, the default: the last step's weights). On a rocket run's last
-            checkpoint, 0.98 scored a fresh batch of the final policy 1.7-1.9 nats lower after one
-            fit (three seeds: -57.5 to -58.5 against -55.7 to -56.8); in the loop (rocket seed 0,
-            ensemble of 5) its second policy batch scored 32.3 against -36.3 without, so it is not
-            in a tuning.
+            ``average_decay``; 0, the default: the last step's weights).
         model_member_sampling: ``"trajectory"`` or ``"step"``: how imagined rollouts draw an
             ensemble member (``algo.networks.model_members`` > 1; :class:`~sbrl.envs.SDEModelEnv`).
         model_pessimistic: the barrier's expectation takes the worst member (ensembles only).
@@ -100,7 +94,6 @@ class PhaseSizes:
             half-ranges (:func:`~sbrl.trainers.policy_phase.shrink_update` on
             :func:`~sbrl.trainers.policy_phase.action_change`). The change is
             logged either way (``policy/action_change``, and ``policy/step_scale`` with the region).
-            On rocket at 0.025 the first policy phase (a change of 0.59) was cut to 1/64 of itself.
         policy_max_disagreement_rise: a trust region in the model's own terms (``None``, the
             default: none; ensembles only): after the phase, the update is shrunk until the
             members' disagreement along the updated policy's imagined runs (``model/disagreement``'s
@@ -109,10 +102,6 @@ class PhaseSizes:
             then moves only where the model is as sure as where it was
             (:func:`~sbrl.trainers.policy_phase.shrink_update`; logged as
             ``policy/disagreement_before``, ``policy/disagreement_after`` and ``policy/step_scale``).
-            On rocket seed 0 (ensemble of 5, disagreement weight 1) it kept the held-out NLL falling
-            but slowed the policy: at 0 the updates were cut to 1/8-1/16 and J stalled at -150 at
-            the eighth evaluation (without: -116.7), at 0.1 J was -131 at the eleventh (without:
-            -112.6); not in a tuning.
         policy_bootstrap: ``False`` (default): each policy step rolls out ``algo.policy.horizon``
             steps (the full horizon by default) from S0 and sums the rewards. ``True``: the
             bootstrapped phase: short rollouts of ``algo.policy.horizon`` steps whose return is
@@ -369,9 +358,7 @@ class SoftBarrierStepper(OptimizationStepper):
         mean) of the step as the model env takes it, its mean mapped by the env's ``project`` (the unit
         quaternion on rocket and quadrotor: what :meth:`~sbrl.envs.SDEModelEnv.transition` returns and
         imagined steps start from), also when the model trains on the beta-NLL (``model_nll_beta > 0``)
-        or on the unprojected mean, so that it is comparable across runs. (Scored unprojected, rocket's
-        first policy batch after three random ones read 1914.8, 219.7 to 860.0 nats in each quaternion
-        coordinate; the same model's step as its env takes it: -24.9.) ``mixture=True`` scores
+        or on the unprojected mean, so that it is comparable across runs. ``mixture=True`` scores
         the ensemble's predictive density instead, the members' mixture
         (:meth:`~sbrl.objectives.SDEModelLoss.predictive_nll`; the loop logs it as
         ``model/heldout_nll_mixture``).

@@ -120,8 +120,8 @@ def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, tot
     collected). Its first ``init_random_frames`` frames take uniformly random actions from the env's
     action spec (TorchRL's ``init_random_frames``) instead of the policy's. The batch count, not the
     optimiser's iteration, seeds them: TorchRL's ``Trainer`` runs no optimisation step until the
-    random frames are in, so an iteration count stands still over them (and seeded every random
-    batch alike: three identical batches, before 2026-12-23).
+    random frames are in, so an iteration count stands still over them and would seed every random
+    batch alike.
     """
     check_positive_int("frames_per_batch", frames_per_batch)
     if not isinstance(first_batch, int) or first_batch < 0:
