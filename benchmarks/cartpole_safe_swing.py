@@ -8,7 +8,7 @@
         --save-policy swing.pt --certify 2000                             # distilled with injected noise, then its bounds
 
 No LQR at the upright pole keeps the cart safe: catching the pole leaning at theta ~ -0.55 drives the cart
-to x ~ -1.1 (README, reference controllers). This script asks whether any controller can be both safe and
+to x ~ -1.1. This script asks whether any controller can be both safe and
 balanced, in two steps:
 
 1. **A nominal trajectory.** Direct multiple shooting on the noise-free system from one start state
@@ -25,7 +25,7 @@ balanced, in two steps:
    with its 95% interval, J and the share of runs balanced (abs(theta) below 0.1 rad over the last 10 steps).
 
 The nominal answers the feasibility question for the noise-free system from one start; the tracker
-is a feedback controller around it (at the default margin, safe and balanced: README, reference
+is a feedback controller around it (at the default margin, safe and balanced: the reference
 controllers). It knows the step index (it counts its calls within one rollout), so it is a time-varying policy, not
 one of the observation-only policies sbrl trains.
 
@@ -37,7 +37,7 @@ one of the observation-only policies sbrl trains.
    policy class, or the optimiser, keeps the soft barrier from this task. ``--label-noise SIGMA ...``
    distils instead by one behaviour-cloning fit on the tracker's own runs with its forces perturbed
    (DART, :func:`distil_with_noise`): its labels keep the step index the tracker used, and it was
-   safe on every seed tried where the DAgger rounds alternate (README, reference controllers).
+   safe on every seed tried where the DAgger rounds alternate.
 4. **Its certificate** (``--certify STEPS``): the distilled policy's safe probability on
    ``--truth-runs`` real runs, then the evaluator's bounds of it (:func:`sbrl.evaluation.practical_lower_bound`
    with the known model and a fresh barrier): a known answer for the bounds on a 4-D system.

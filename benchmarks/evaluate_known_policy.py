@@ -2,8 +2,7 @@
 
 Prints s_e with its 95% Clopper–Pearson interval and J over 500 real runs, then the practical
 lower bound (Delta from noise-free pairs, a barrier retrained on Su enlarged by Delta) from a
-NeuralSDE fitted on 12,800 transitions (half under the policy, half random). The numbers in the
-README come from this script:
+NeuralSDE fitted on 12,800 transitions (half under the policy, half random):
 
     python benchmarks/evaluate_known_policy.py
 """

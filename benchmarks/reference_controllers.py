@@ -4,7 +4,7 @@
     python benchmarks/reference_controllers.py --episodes 2000
 
 These are the bars of the comparison: a learned policy must be safe and do the task at least as
-well. The README's numbers come from this script (one seed, noise on, full horizon).
+well (one seed, noise on, full horizon).
 """
 
 import argparse

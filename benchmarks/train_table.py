@@ -1,9 +1,9 @@
-"""Full sbrl-train runs, one at a time, and their per-seed table (the results of the sbrl-train issue).
+"""Full sbrl-train runs, one at a time, into the layout of results/ (results/<system>/<algo>/seed<k>), and their per-seed table.
 
     python benchmarks/train_table.py                                 # sde2d, seeds 0-4
     python benchmarks/train_table.py --systems cartpole rocket quadrotor --seeds 0
     python benchmarks/train_table.py --algos ppo ppo_lag focops --seeds 0 1 2   # the baselines
-    python benchmarks/train_table.py --report-only --out results/train   # print the table of finished runs
+    python benchmarks/train_table.py --report-only   # print the table of the runs in results/
 
 Each run is ``python -m sbrl.train env=<system> seed=<k> hydra.run.dir=<out>/<system>/<algo>/seed<k>``
 (plus any ``--override``); runs go one after another, because two at once slow each other down on
@@ -66,7 +66,7 @@ def main() -> None:
     parser.add_argument("--systems", nargs="+", default=["sde2d"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--algos", nargs="+", default=["soft_barrier"], help="soft_barrier, ppo, ppo_lag, focops, reference")
-    parser.add_argument("--out", type=Path, default=Path("results/train"))
+    parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--override", action="append", default=[], help="a Hydra override for every run")
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--timeout", type=float, default=None, help="seconds before a run is stopped (resumable)")
