@@ -226,7 +226,7 @@ def grid_check(
     model_env, policy, barrier, per_side: int = 401, expectation: GaussianExpectation | None = None,
     tolerance: float = 1e-3, eta: float | None = None, lam_u: float | None = None, chunk: int = 16384,
 ) -> GridCheck:
-    """The barrier conditions on all of a 2-D S, from grids of ``per_side``^2 points and Lipschitz margins.
+    """The barrier conditions on all of a 2-D S, from grids of ``per_side`` x ``per_side`` points and Lipschitz margins.
 
     With ``r`` half a grid cell's diagonal (every point of a box lies within ``r`` of a grid point of
     that box) and the constants of the module docstring:
@@ -262,8 +262,8 @@ def grid_check(
     lip_b = barrier_lipschitz(barrier)
     device = model_env.device
     with torch.no_grad():
-        s0_points, s0_step = _grid(*[t.cpu() for t in spec.initial_set.sampling_box()], per_side)
-        su_points, su_step = _grid(*[t.cpu() for t in spec.unsafe_set.sampling_box()], per_side)
+        s0_points, s0_step = _grid(*[t.cpu() for t in spec.set_box(spec.initial_set)], per_side)
+        su_points, su_step = _grid(*[t.cpu() for t in spec.set_box(spec.unsafe_set)], per_side)  # free coordinates over S
         su_points = su_points[spec.is_unsafe(su_points.to(device)).cpu()]
         eta_grid = float(barrier.value(s0_points.to(device)).max())
         lam_u_grid = float(barrier.value(su_points.to(device)).min()) if su_points.numel() else 1.0
@@ -355,11 +355,11 @@ def grid_lower_bound(
         states = imagined_states(enlarged.with_safety_spec(enlarged.safety_spec, seed=seed + 1), policy, episodes)
         low, high = enlarged.safety_spec.state_box()
         unsafe = enlarged.safety_spec.unsafe_set
-        su_low, su_high = unsafe.sampling_box()
+        su_low, su_high = enlarged.safety_spec.set_box(unsafe)
         box = torch.stack((states.amin(0).cpu() - margin, states.amax(0).cpu() + margin))
-        for k, d in enumerate(getattr(unsafe, "dims", range(2))):  # Su may bound some coordinates only
-            box[0, d] = min(float(box[0, d]), float(su_low[k]) - su_margin)
-            box[1, d] = max(float(box[1, d]), float(su_high[k]) + su_margin)
+        for d in unsafe.dims:  # Su may bound some coordinates only
+            box[0, d] = min(float(box[0, d]), float(su_low[d]) - su_margin)
+            box[1, d] = max(float(box[1, d]), float(su_high[d]) + su_margin)
         box = box.clamp(low, high)
         axes = GridBarrier.axes_for(enlarged.safety_spec, spacing, ((float(box[0, 0]), float(box[1, 0])),
                                                                    (float(box[0, 1]), float(box[1, 1])), fine_spacing))

@@ -103,7 +103,7 @@ def _order(values, preferred) -> list:
 
 
 def system_label(run: dict) -> str:
-    """The table's name of a run's system: its name, plus its constructor overrides or own class when it has them.
+    """The table's name of a run's system: its name, plus its constructor overrides, own class or own env factory when it has them.
 
     Two runs are the same system only when their name, overrides and ``system`` node agree, so a
     run with ``noise=0.1`` is not averaged with the default ``sde2d``.
@@ -113,12 +113,17 @@ def system_label(run: dict) -> str:
         'sde2d'
         >>> system_label({"system": "sde2d", "config": {"env": {"real": {"overrides": {"noise": 0.1}}}}})
         'sde2d{noise=0.1}'
+        >>> system_label({"system": "sde2d", "config": {"env": {"real": {"_target_": "mine.make_env", "overrides": {}}}}})
+        'sde2d{mine.make_env}'
     """
     real = run.get("config", {}).get("env", {}).get("real", {})
     parts = [f"{k}={v}" for k, v in sorted((real.get("overrides") or {}).items())]
     system = real.get("system")
     if system is not None:
         parts.insert(0, system.get("_target_", str(system)) if isinstance(system, dict) else str(system))
+    factory = real.get("_target_", "sbrl.configs.make_env")
+    if factory != "sbrl.configs.make_env":  # an env built by a factory of the user's: never a built-in system
+        parts.insert(0, factory)
     return run["system"] + ("{" + ",".join(parts) + "}" if parts else "")
 
 

@@ -11,7 +11,7 @@ measurement, over the schema in :mod:`sbrl.configs`), ``tuning/`` (a method's se
 system) and ``logger/`` (TorchRL's CSV logger by default). Each algorithm of
 :mod:`sbrl.trainers.algorithms` builds a stock TorchRL :class:`~torchrl.trainers.Trainer`: one
 ``Collector`` on the batched real env for the whole run, its ``OptimizationStepper`` (the soft
-barrier's model, barrier and policy phases, :class:`~sbrl.trainers.SoftBarrierStepper`, or a
+barrier's model, barrier and policy phases, :class:`~sbrl.trainers.soft_barrier_stepper.SoftBarrierStepper`, or a
 baseline's on-policy update), the evaluator, the policy selection and an atomic checkpoint as
 ``post_steps_log`` hooks. After training, the selected policy is measured on fresh evaluation seeds
 (s_e with its interval, J, the system's task metrics, and the algorithm's own: the soft barrier's
@@ -22,6 +22,8 @@ practical bound 1 - eta with Delta and the c-martingale bound) and the run direc
 from __future__ import annotations
 
 import json
+import logging
+import sys
 import time
 from pathlib import Path
 
@@ -35,12 +37,14 @@ from sbrl.envs.registry import SYSTEMS
 from sbrl.evaluation import rollout_policy, summarize_rollout
 from sbrl.trainers.algorithms import ALGORITHMS, TrainingRun
 from sbrl.trainers.algorithms.common import positive_int
-from sbrl.trainers.checkpointing import load_checkpoint
+from sbrl.trainers.checkpointing import load_checkpoint, save_atomic
 from sbrl.trainers.common import SeedStream, TrainingDivergedError, derived_seed
 from sbrl.trainers.selection import SELECTION_RULES
 from sbrl.trainers.trainer_state import close_progress_bar, load_trainer_state
 
 CONFIG_DIR = Path(__file__).resolve().parent / "conf"
+MAKE_ENV = "sbrl.configs.make_env"  # env.real's own factory; any other _target_ builds a user's env
+POLICY_FILE = "policy.pt"  # the selected policy's and the loop barrier's state_dicts (sbrl.runs.load_policy)
 
 register_configs()
 
@@ -57,8 +61,13 @@ def check_train_config(cfg: DictConfig) -> None:
         ...
         ValueError: env.real.name='pendulum' is unknown; choose one of sde2d, cartpole, rocket, quadrotor (env=<name>), or give a system of your own in env.real.system (README: Your own system).
     """
-    name, system = cfg.env.real.name, cfg.env.real.get("system")
-    if system is None and name not in SYSTEMS:
+    name, system, factory = cfg.env.real.name, cfg.env.real.get("system"), cfg.env.real.get("_target_", MAKE_ENV)
+    if factory != MAKE_ENV and name in SYSTEMS:
+        raise ValueError(
+            f"env.real.name={name!r} is a built-in system's name, but env.real._target_={factory!r} builds the env: "
+            "name your own env differently (env.real.name=<yours>), so that its runs are not counted as the built-in one's."
+        )
+    if system is None and factory == MAKE_ENV and name not in SYSTEMS:
         raise ValueError(
             f"env.real.name={name!r} is unknown; choose one of {', '.join(SYSTEMS)} (env=<name>), "
             "or give a system of your own in env.real.system (README: Your own system)."
@@ -157,6 +166,8 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     if run.selection.rule == "imagined_last_model":  # the imagined evaluations' next seed: states and noise none of them drew
         run.selection.rescore(run.selection.evaluation.seed + run.selection.evaluation.count)
     selected = run.selection.restore()
+    barrier = getattr(run, "barrier", None)
+    save_atomic({"policy": run.policy.state_dict(), "barrier": None if barrier is None else barrier.state_dict()}, run_dir / POLICY_FILE)
     real = rollout_policy(run.real_env, run.policy, cfg.final.episodes, seed=derived_seed(cfg.seed, SeedStream.FINAL_EVALUATION))
     evaluation = summarize_rollout(real)
     metrics = {
@@ -172,9 +183,21 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     states = torch.cat((real.get("observation")[:, :1], real.get(("next", "observation"))), 1).cpu()
     unsafe = real.get(("next", "cost")).squeeze(-1).amax(-1).cpu() > 0
     metrics.update(run.real_env.system.task_metrics(states))
-    metrics.update(run.final_measurement(cfg, evaluation))
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))  # s_e and J are safe before the bounds run
+    errors = {}
+    try:
+        metrics.update(run.final_measurement(cfg, evaluation))
+    except Exception as err:  # a failing bound must not cost the run its measured s_e and J
+        errors["final_measurement"] = f"{type(err).__name__}: {err}"
     if cfg.plots:
-        metrics["plots"] = [Path(p).name for p in run.plots(cfg, run_dir, states, unsafe)]
+        try:
+            metrics["plots"] = [Path(p).name for p in run.plots(cfg, run_dir, states, unsafe)]
+        except Exception as err:
+            errors["plots"] = f"{type(err).__name__}: {err}"
+    if errors:
+        metrics["errors"] = errors
+        for where, text in errors.items():
+            print(f"sbrl-train: the {where.replace('_', ' ')} failed ({text}); metrics.json keeps everything else", file=sys.stderr)
     # training (summed over resumed parts), then this measurement (selection, bound, plots)
     final_seconds = time.perf_counter() - started
     metrics["timing"] = {"train_seconds": run.clock_total, "final_seconds": final_seconds,
@@ -218,7 +241,9 @@ def format_summary(metrics: dict) -> str:
         valid = "valid" if d["bound"] <= metrics["safe_rate"] else "INVALID (above s_e)"
         rows.append(("data-only bound", f"{100 * d['bound']:.1f}%  {valid}{', vacuous: ' + d['vacuous'] if d['vacuous'] else ''}  "
                      f"(eps={d['model_error']['epsilon']:.2g} from {d['model_error']['transitions']:,} held-out real transitions; no simulator)"))
-    if "grid_check" in metrics:
+    if "grid_check" in metrics and "null" in metrics["grid_check"]:
+        rows.append(("grid check", "null: " + metrics["grid_check"]["null"]))
+    elif "grid_check" in metrics:
         g = metrics["grid_check"]
         verdict = "holds" if g["holds"]["supermartingale"] else "FAILS"
         rows.append(("grid check (all of S)", f"supermartingale {verdict}: certified c={g['c_certified']:.2g} per step (grid max "
@@ -249,6 +274,8 @@ def format_summary(metrics: dict) -> str:
 def run_training(cfg: DictConfig, run_dir: Path) -> dict:
     """Check ``cfg``, train (resuming from ``run_dir``'s checkpoint if there is one) and report."""
     check_train_config(cfg)
+    if not cfg.progress:  # TorchRL's INFO lines follow the progress switch
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
     previous_threads = torch.get_num_threads()
     if cfg.get("threads") is not None:
         torch.set_num_threads(cfg.threads)
@@ -273,8 +300,10 @@ def _train_and_report(cfg: DictConfig, run_dir: Path) -> dict:
         close_progress_bar(run.trainer)
     run.clock_total = run.checkpoint.extra()["train_seconds"]
     metrics = final_report(cfg, run, run_dir)
-    print(format_summary(metrics))
-    print(f"saved {run_dir / 'metrics.json'}")
+    summary = f"{format_summary(metrics)}\nsaved {run_dir / 'metrics.json'} and {run_dir / POLICY_FILE}"
+    print(summary)
+    with open(run_dir / "train.log", "a") as log:
+        log.write(summary + "\n")
     return metrics
 
 

@@ -22,6 +22,7 @@ def zero_policy():
 
 
 # -- known answer -----------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("d, sigma", [(0.5, 1.0), (1.0, 1.0), (0.5, 0.0)])
 def test_barrier_bound_on_brownian_motion_with_drift_is_valid_and_tight(d, sigma):
     """Brownian motion with drift mu = -1 from -d enters Su = [0, inf) with probability exp(-2 d / sigma^2)."""
@@ -265,6 +266,7 @@ def test_lie_weight_follows_violations_and_is_checkpointed():
 
 
 # -- composition: a system of our own, written from the README ---------------------------------------
+@pytest.mark.slow
 def test_composition_on_a_system_defined_here():
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 

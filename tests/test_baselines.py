@@ -234,6 +234,7 @@ def multiplier_history(tmp_path):
     return history["cmdp/multiplier"], history["cmdp/measured_cost"]
 
 
+@pytest.mark.slow
 def test_on_sde2d_the_multiplier_rises_while_violated_and_the_constraint_makes_ppo_safer(tmp_path):
     # a strict per-step limit on the signed cost (stay 1.8 away from Su on average) is violated at first
     # (compared at the safest-best training-time evaluation: the last of 6 on-policy iterations swings too much to compare)

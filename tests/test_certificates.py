@@ -25,6 +25,7 @@ def _runs(env, policy, episodes, seed):
         return env.imagine(policy, start, env.horizon)
 
 
+@pytest.mark.slow
 def test_data_only_bound_stays_valid_with_a_wrong_model_where_the_uncorrected_bound_does_not():
     """Brownian motion with drift -1 from x = -1 (Su = [0, inf)); the model's drift is -2, so it believes the system safer.
 

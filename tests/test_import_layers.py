@@ -19,7 +19,7 @@ LAYERS = [
      "sbrl.trainers.checkpointing", "sbrl.trainers.trainer_state", "sbrl.trainers.accounting", "sbrl.trainers.__init__"),
     ("sbrl.evaluation", "sbrl.certificates", "sbrl.plotting", "sbrl.configs"),
     ("sbrl.trainers.algorithms",),
-    ("sbrl.train", "sbrl.demo", "sbrl.table", "sbrl.__init__"),
+    ("sbrl.train", "sbrl.demo", "sbrl.table", "sbrl.runs", "sbrl.__init__"),
 ]
 
 

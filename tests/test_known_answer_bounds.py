@@ -81,6 +81,7 @@ def test_the_known_answers_are_what_the_module_says(truths):
      # the term that keeps B out of saturation along the runs (rocket's tuning) must not buy a false certificate
      (NEAR_CERTAIN, 0, 0.1), (UNSAFE, 0, 0.1)],
 )
+@pytest.mark.slow
 def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, seed, visited_weight):
     torch.manual_seed(seed)
     barrier = SoftBarrier.from_spec(real.safety_spec, pin_unsafe=True)
@@ -101,6 +102,7 @@ def test_a_fresh_barrier_certifies_no_more_than_the_truth(real, truths, gain, se
         assert bound.c_martingale <= 0.01
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("gain, fine_spacing", [(NEAR_095, 0.005), (UNSAFE, 0.05)])
 def test_a_grid_barrier_certifies_the_095_policy_within_01_of_the_truth_and_never_above_it(real, truths, gain, fine_spacing):
     # grid_lower_bound's defaults (spacing 0.005 over the runs' box and Su's, the 5 x 5 stencil): measured 0.857

@@ -60,6 +60,7 @@ def fit(sde, data, dt, steps, lr=3e-3, batch=512):
     return fit_model(loss, buffer_of(data), steps=steps, batch_size=batch, optimizer=optimizer, scheduler=schedule).nll
 
 
+@pytest.mark.slow
 def test_recovers_a_known_linear_sde():
     system = LinearSDE()
     g = torch.Generator().manual_seed(0)
@@ -91,6 +92,7 @@ def random_policy_transitions(name, episodes, length, seed):
     return env.system, collect_transitions(env, episodes * length)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, episodes, length, margin", BENCHMARK_FITS)
 def test_fits_benchmark_systems_near_the_true_density(name, episodes, length, margin):
     system, train = random_policy_transitions(name, episodes, length, seed=0)

@@ -144,6 +144,7 @@ def _train_command(run_dir: Path, *overrides) -> list[str]:
     return [sys.executable, "-m", "sbrl.train", f"hydra.run.dir={run_dir}", *TINY, "env.iterations=4", *overrides]
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_and_ends_with_the_uninterrupted_metrics(tmp_path):
     killed, straight = tmp_path / "killed", tmp_path / "straight"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -174,6 +175,7 @@ def _multirun(tmp_path: Path, *overrides) -> None:
     assert out.returncode == 0, out.stderr[-3000:]
 
 
+@pytest.mark.slow
 def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     _multirun(tmp_path, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1")
@@ -187,6 +189,7 @@ def test_multirun_through_the_joblib_launcher_runs_two_seeded_jobs(tmp_path):
     assert (tmp_path / "eff.png").is_file()
 
 
+@pytest.mark.slow
 def test_optuna_sweep_maximises_the_returned_objective_over_the_eta_weight(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
     _multirun(tmp_path, "hydra/sweeper=optuna", "hydra.sweeper.n_trials=2", "hydra.sweeper.direction=maximize",
@@ -389,6 +392,7 @@ def test_a_diverging_run_stops_clearly_and_keeps_its_last_good_checkpoint(tmp_pa
     assert load_checkpoint(tmp_path / "checkpoint.pt")["trainer"]["collected_frames"] == 800
 
 
+@pytest.mark.slow
 def test_cartpole_first_iteration_at_full_size_no_longer_diverges(tmp_path):
     """Seed 1's first policy phase used to explode: policy loss 373 -> 1.3e6 in 10 steps with neither
     clamp, imagined |x_dot| 1.6e5 with the barrier's clamp alone (see SoftBarrier, NeuralSDE.input_clip)."""

@@ -333,7 +333,7 @@ class TrajectoryTracker(nn.Module):
     ``(S, U)`` (:func:`step_jacobians`), with per-step costs ``(s - S_t)' Q (s - S_t) + (a - U_t)' R (a - U_t)``
     and ``10 Q`` at the end. With ``hold_from`` the plan rests at an equilibrium from that step on
     (:func:`hold_plan`): there the gain is the stationary LQR's of the linearisation at it
-    (:func:`~sbrl.control.linear.discrete_riccati`), whose cost-to-go ends the recursion before it,
+    (:func:`~sbrl.control.discrete_riccati`), whose cost-to-go ends the recursion before it,
     so that the tracker stabilises the rest point as a time-invariant law, without the end's
     effects. :meth:`act` is the controller at a given step; as a module (for
     rollouts) its step index is the number of calls since :meth:`restart`, one call per step of a

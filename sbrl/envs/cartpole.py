@@ -86,7 +86,7 @@ class Cartpole(ControlSystem):
         return torch.cat((state[..., 2:4], torch.zeros_like(state[..., 2:4])), dim=-1)
 
     def task_metrics(self, states: torch.Tensor) -> dict:
-        """``cartpole_balance``: |theta| over the last 10 steps of each trajectory, and the share balanced (below 0.1 rad).
+        """``cartpole_balance``: ``|theta|`` over the last 10 steps of each trajectory, and the share balanced (below 0.1 rad).
 
         Example:
             >>> states = torch.zeros(2, 101, 4)

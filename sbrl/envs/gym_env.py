@@ -34,7 +34,7 @@ class SafeControlGymEnv(gym.Env):
     """One copy of a benchmark system as a ``gymnasium.Env``.
 
     Args:
-        system (str): the system name (see :data:`sbrl.envs.SYSTEMS`).
+        system (str): the system name (see ``sbrl.envs.SYSTEMS``).
         process_noise (bool): the switch: process noise on (default) or off.
         **overrides: constructor arguments of the system (noise levels among them, e.g. ``noise=0.1``).
 

@@ -51,6 +51,9 @@ class SafetySpec(nn.Module):
         state_space (StateSet): S, on all coordinates; used to sample barrier-training states and
             the free coordinates of Su samples.
         reward (callable): ``reward(state, action) -> (*batch,)``, the known reward.
+        initial_may_meet_unsafe (bool): accept an S0 that meets Su (``False``, the default, refuses
+            one whose samples fall in Su: no policy can be safe from there). The evaluator's specs
+            with Su enlarged by Delta (:meth:`dilated`) accept it and report the bound vacuous.
 
     Example:
         >>> from sbrl.envs.sets import Ball, Box
@@ -75,6 +78,7 @@ class SafetySpec(nn.Module):
         unsafe_set: StateSet,
         state_space: StateSet,
         reward: RewardFn,
+        initial_may_meet_unsafe: bool = False,
     ):
         super().__init__()
         self.state_dim = check_positive_int("state_dim", state_dim)
@@ -89,6 +93,20 @@ class SafetySpec(nn.Module):
         self.unsafe_set = unsafe_set
         self.state_space = state_space
         self.reward_fn = reward
+        if not initial_may_meet_unsafe:
+            self._check_initial_outside_unsafe()
+
+    def _check_initial_outside_unsafe(self, samples: int = 4096) -> None:
+        """Refuse an S0 that meets Su, judged on ``samples`` draws of S0 (a fixed generator: the check is reproducible)."""
+        device = next(self.initial_set.buffers(), torch.empty(0)).device  # the global RNG stays untouched
+        states = self.sample_initial(samples, torch.Generator(device=device).manual_seed(0))
+        inside = self.is_unsafe(states)
+        if bool(inside.any()):
+            first = [round(float(v), 4) for v in states[inside][0]]
+            raise ValueError(
+                f"initial_set meets unsafe_set: {int(inside.sum())} of {samples} samples of S0 lie in Su (e.g. {first}); "
+                "no policy is safe from there. Move S0 out of Su, or shrink Su."
+            )
 
     def _check(self, states: torch.Tensor) -> None:
         check_last_dim("state", states, self.state_dim)
@@ -124,12 +142,12 @@ class SafetySpec(nn.Module):
         return self.unsafe_margin(states) >= 0
 
     def with_unsafe_set(self, unsafe_set: StateSet) -> "SafetySpec":
-        """The same task with another unsafe set (S0, S and the reward are shared, not copied)."""
-        return SafetySpec(self.state_dim, self.initial_set, unsafe_set, self.state_space, self.reward_fn)
+        """The same task with another unsafe set (S0, S and the reward are shared, not copied); S0 may meet it."""
+        return SafetySpec(self.state_dim, self.initial_set, unsafe_set, self.state_space, self.reward_fn, initial_may_meet_unsafe=True)
 
     def dilated(self, delta) -> "SafetySpec":
         """The task with Su enlarged by the box ``[-delta, delta]`` (a superset of the Minkowski sum;
-        see :meth:`~sbrl.envs.sets.StateSet.dilate`): what the practical safety bound trains against."""
+        see :meth:`~sbrl.envs.StateSet.dilate`): what the practical safety bound trains against."""
         return self.with_unsafe_set(self.unsafe_set.dilate(delta))
 
     def state_box(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,6 +155,30 @@ class SafetySpec(nn.Module):
         low, high = self.state_space.sampling_box()
         if not bool(torch.isfinite(low).all() and torch.isfinite(high).all()):
             raise ValueError(f"the state space has no finite box (low={low.tolist()}, high={high.tolist()}).")
+        return low, high
+
+    def set_box(self, state_set: StateSet) -> tuple[torch.Tensor, torch.Tensor]:
+        """Finite ``(low, high)`` over the full state around ``state_set``: its sampling box on the
+        coordinates it constrains, S's box on the others and wherever its own box is infinite.
+
+        Grids and plots of a set that constrains some coordinates only (a half-space, a ``Product``
+        with free coordinates, a ball on two of four) are built over this box.
+
+        Example:
+            >>> from sbrl.envs.sets import Box
+            >>> spec = SafetySpec(2, Box([-0.1, -0.1], [0.1, 0.1]), Box([1.0], [float("inf")], dims=(0,)),
+            ...                   Box([-3.0, -2.0], [3.0, 2.0]), NormReward((0,)))
+            >>> [t.tolist() for t in spec.set_box(spec.unsafe_set)]
+            [[1.0, -2.0], [3.0, 2.0]]
+        """
+        low, high = (t.clone() for t in self.state_box())
+        set_low, set_high = state_set.sampling_box()
+        dims = range(self.state_dim) if isinstance(state_set, Product) else state_set.dims
+        for k, d in enumerate(dims):
+            if torch.isfinite(set_low[k]):
+                low[d] = set_low[k].to(low)
+            if torch.isfinite(set_high[k]):
+                high[d] = set_high[k].to(high)
         return low, high
 
     def reward(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

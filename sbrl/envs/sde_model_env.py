@@ -307,7 +307,7 @@ class SDEModelEnv(ModelBasedEnvBase):
         Gives the same tensordict entries as ``env.rollout(horizon, policy, tensordict=env.reset(td),
         auto_reset=False)`` (``observation``, ``action`` and ``next``'s ``observation``, ``reward``,
         ``cost``, ``unsafe_margin``), of shape ``(*batch, horizon)``, from the same noise draws. With
-        the Euler solver it integrates with :func:`~sbrl.modules.neural_sde.euler_maruyama`; other solvers go through
+        the Euler solver it integrates with :func:`~sbrl.modules.euler_maruyama`; other solvers go through
         ``torchsde``.
 
         Args:

@@ -17,6 +17,7 @@ can use the time derivative without stepping an env.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -46,6 +47,26 @@ class ControlSystem(nn.Module):
     """
 
     name: str = "system"
+
+    def __init_subclass__(cls, **kwargs):
+        """Every subclass's construction ends by checking its ``dynamics`` once (:meth:`_check_dynamics`)."""
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            return
+
+        @functools.wraps(init)
+        def checked_init(self, *args, **kw):
+            depth = self.__dict__.get("_init_depth", 0)
+            self.__dict__["_init_depth"] = depth + 1
+            try:
+                init(self, *args, **kw)
+            finally:
+                self.__dict__["_init_depth"] = depth
+            if depth == 0:
+                self._check_dynamics()
+
+        cls.__init__ = checked_init
     #: the state coordinates that are angles: the physics is 2 pi-periodic in them (a learned model
     #: can read their sin and cos, :class:`~sbrl.modules.NeuralSDE`'s ``angles``); none by default
     angle_coordinates: tuple[int, ...] = ()
@@ -84,6 +105,22 @@ class ControlSystem(nn.Module):
         self.noise_per_substep = bool(noise_per_substep)
         self.safety_spec = safety_spec
         self.state_names = tuple(state_names)
+
+    def _check_dynamics(self) -> None:
+        """Call ``dynamics`` on two states of S0 at the middle action: it must return their shape and dtype."""
+        name = f"{type(self).__name__}.dynamics"
+        states = self.safety_spec.sample_initial(2, torch.Generator(device=self.noise_std.device).manual_seed(0)).to(self.noise_std)
+        actions = (0.5 * (self.action_low + self.action_high)).expand(2, self.action_dim)
+        try:
+            out = self.dynamics(states, actions)
+        except Exception as err:
+            raise ValueError(f"{name}(state, action) fails on states of shape {tuple(states.shape)} and actions of shape "
+                             f"{tuple(actions.shape)}: {type(err).__name__}: {err}") from err
+        if not isinstance(out, torch.Tensor) or out.shape != states.shape or out.dtype != states.dtype:
+            got = f"shape {tuple(out.shape)} and dtype {out.dtype}" if isinstance(out, torch.Tensor) else type(out).__name__
+            raise ValueError(f"{name}(state, action) must return the time derivative with the state's shape and dtype, "
+                             f"{tuple(states.shape)} and {states.dtype} here, but returned {got}; stack one derivative per "
+                             f"coordinate along the last dimension (torch.stack(..., -1)).")
 
     # -- physics ---------------------------------------------------------------------------------
     def dynamics(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:  # pragma: no cover

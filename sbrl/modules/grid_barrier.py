@@ -174,11 +174,10 @@ class GridBarrier(TensorDictModule):
         if spec.state_dim != 2:
             raise ValueError(f"a grid barrier covers 2-D state spaces only; this one has {spec.state_dim} dimensions.")
         low, high = spec.state_box()
-        su_low, su_high = spec.unsafe_set.sampling_box()
-        dims = list(getattr(spec.unsafe_set, "dims", range(2)))
+        su_low, su_high = spec.set_box(spec.unsafe_set)
         axes = []
         for k in range(2):
-            marks = [float(su_low[dims.index(k)]), float(su_high[dims.index(k)])] if k in dims else []
+            marks = [float(su_low[k]), float(su_high[k])] if k in spec.unsafe_set.dims else []
             fine = None
             if refine is not None:
                 fine = (refine[k][0], refine[k][1], refine[2] if isinstance(refine[2], (int, float)) else refine[2][k])

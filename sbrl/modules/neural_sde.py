@@ -351,7 +351,7 @@ class NeuralSDE(nn.Module):
         are unchanged wherever neither the old nor the new ``input_clip`` binds; where the old clip
         bound (states beyond ``input_clip`` standard deviations of the first data), the model now
         sees them. The outputs' scales are left as fitted. For a loop whose policy moves away from
-        the first data: :func:`~sbrl.trainers.fit_model`'s ``refit_state_input``
+        the first data: :func:`~sbrl.trainers.model_phase.fit_model`'s ``refit_state_input``
         (``algo.loop.model_normalization=data_each_iteration``).
 
         Example:
@@ -491,7 +491,7 @@ class NeuralSDE(nn.Module):
         velocity's in :class:`~sbrl.envs.rigid_body.RigidBodyFrame` with ``body_fixed_actuators``),
         that is the exact answer at once, which gradient steps reach only slowly (a weight of a
         few units at Adam's 1e-3 per step). Needs the normalisations (:meth:`fit_normalization`).
-        For a loop: :func:`~sbrl.trainers.fit_model`'s ``linear_least_squares``.
+        For a loop: :func:`~sbrl.trainers.model_phase.fit_model`'s ``linear_least_squares``.
 
         Example:
             >>> sde = NeuralSDE(2, 1, hidden=8, depth=1)

@@ -55,10 +55,10 @@ class SoftBarrierPolicyLoss(KeyedInputs, LossModule):
 
     * ``J_hat``: the mean discounted imagined return with the known reward; ``J_scale`` a fixed
       normaliser (``return_scale``; by default the effective horizon (``horizon``, or at most
-      ``1 / (1 - gamma)`` with a value network) times the mean |r| at the first batch of start
+      ``1 / (1 - gamma)`` with a value network) times the mean ``|r|`` at the first batch of start
       states under the mid action, fixed then and kept in a buffer so checkpoints carry it).
       With a ``value_network`` the return is bootstrapped: ``J_hat`` is the mean over the rollout's
-      steps of the discounted TD(lambda) returns (:func:`~sbrl.objectives.value_loss.lambda_returns`,
+      steps of the discounted TD(lambda) returns (:func:`~sbrl.objectives.lambda_returns`,
       the actor objective of Dreamer), with the value frozen and its gradient reaching the policy
       through the imagined states; a short ``horizon`` then replaces a full-horizon rollout, and the
       start states may be any states (replayed or imagined), not only S0. The value is trained

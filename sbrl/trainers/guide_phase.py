@@ -322,7 +322,7 @@ def track_plan(model_env: SDEModelEnv, config: GuideConfig, states: torch.Tensor
 
 
 def plan_through_model(model_env: SDEModelEnv, config: GuideConfig, policy=None, previous: tuple | None = None):
-    """The guided phase's plan and tracker: :func:`~sbrl.control.trajectory.plan_trajectory` on the model's noise-free step.
+    """The guided phase's plan and tracker: :func:`~sbrl.control.plan_trajectory` on the model's noise-free step.
 
     The plan starts at the centre of S0's sampling box, keeps S's box (on ``config.bounded_states``) and
     ``config.clearance`` outside Su, and maximises the return, from ``config.guess`` (``previous``
@@ -562,7 +562,7 @@ class GuidedCollectionPolicy(TensorDictModuleBase):
         return self.tracker is not None
 
     def arm(self, tracker: TrajectoryTracker, sigma) -> None:
-        """Act as ``tracker`` with its actions perturbed by N(0, ``sigma``^2) (a number or one per action coordinate)."""
+        """Act as ``tracker`` with its actions perturbed by N(0, sigma^2) (``sigma`` a number or one per action coordinate)."""
         if not isinstance(tracker, TrajectoryTracker):
             raise TypeError(f"tracker must be a TrajectoryTracker, got {type(tracker).__name__}.")
         self.tracker, self.sigma = tracker, sigma

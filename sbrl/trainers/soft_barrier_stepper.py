@@ -205,21 +205,21 @@ class SoftBarrierStepper(OptimizationStepper):
        are dropped, as ``sizes`` says);
     2. trains the barrier for ``barrier_steps`` steps on imagined, replayed and S-sampled states
        (:func:`~sbrl.trainers.barrier_phase.fit_barrier`; model and policy frozen by the loss);
-    2. with a ``guide`` whose ``iterations`` hold this one, first replaces the policy by the
+    3. with a ``guide`` whose ``iterations`` hold this one, first replaces the policy by the
        guided phase (:func:`~sbrl.trainers.guide_phase.guide_policy`: a plan through the model,
-       tracked and distilled in imagination), and skips step 3 unless ``guide.policy_phase``;
+       tracked and distilled in imagination), and skips step 4 unless ``guide.policy_phase``;
        with ``guide.distil_on="real"`` (or ``"both"``) it plans and tracks only, arms ``collection`` (the real
        collector's :class:`~sbrl.trainers.guide_phase.GuidedCollectionPolicy`) with the tracker
        for the next ``len(guide.label_noise)`` batches, one perturbation each, and after the
-       last of them fits the policy to the tracker's actions at their states (step 3 rests from
+       last of them fits the policy to the tracker's actions at their states (step 4 rests from
        the plan to that fit; with ``"both"`` also at the tracker's imagined runs); a tracked batch
        with more than ``guide.replan_above`` of its episodes unsafe drops the plan and plans again
        through the model just refitted on it (at most ``guide.replans`` times);
-    3. updates the policy for ``policy_steps`` steps by backpropagation through the model
+    4. updates the policy for ``policy_steps`` steps by backpropagation through the model
        (:func:`~sbrl.trainers.policy_phase.fit_policy`; model and barrier frozen), and with
        ``sizes.policy_bootstrap`` the value after each of them (``value_loss``); with
        ``sizes.policy_max_action_change`` or ``sizes.policy_max_disagreement_rise`` the update is
-       then shrunk into its trust region (:func:`~sbrl.trainers.policy_phase.shrink_update`),
+       then shrunk into its trust region (:func:`~sbrl.trainers.policy_phase.shrink_update`);
 
     and returns the phases' last diagnostics, which the trainer logs (the guided phase's as ``guide/*``). The random streams of
     iteration ``k`` are re-seeded from ``(seed, k)`` first, so a run resumed from a checkpoint draws

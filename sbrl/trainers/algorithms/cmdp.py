@@ -50,6 +50,13 @@ class CMDPAlgorithm:
         check_kwargs("algo.loss", algo.loss, LOSSES[algo.name])
 
     @staticmethod
+    def make_policy(cfg: DictConfig, real):
+        """The run's actor (a TanhNormal ``ProbabilisticActor``, its mean in deterministic mode) for the env ``real``, freshly initialised."""
+        nets = cfg.algo.networks
+        features = make_input_features(nets.get("features", "state"), real.system)
+        return make_gaussian_actor(real, nets.hidden, nets.depth, nets.init_scale, features=features)
+
+    @staticmethod
     def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> TrainingRun:
         algo = cfg.algo
         torch.manual_seed(derived_seed(cfg.seed, SeedStream.NETWORKS))
@@ -57,7 +64,7 @@ class CMDPAlgorithm:
         device = real.device
         nets = algo.networks
         features = lambda: make_input_features(nets.get("features", "state"), real.system)  # noqa: E731  (one map per network)
-        actor = make_gaussian_actor(real, nets.hidden, nets.depth, nets.init_scale, features=features()).to(device)
+        actor = CMDPAlgorithm.make_policy(cfg, real).to(device)
         critic = make_value_network(real, nets.hidden, nets.depth, features=features()).to(device)
         cost_critic = make_value_network(real, nets.hidden, nets.depth, out_key="cost_value", features=features()).to(device)
         constraint = Constraint(**algo.constraint)

@@ -32,9 +32,14 @@ class ReferenceAlgorithm:
             )
 
     @staticmethod
+    def make_policy(cfg: DictConfig, real):
+        """The system's reference controller for the env ``real`` (it has no weights to load)."""
+        return reference_controller(real)
+
+    @staticmethod
     def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> TrainingRun:
         real = make_real_env(cfg)
-        policy = reference_controller(real)
+        policy = ReferenceAlgorithm.make_policy(cfg, real)
         frames_per_batch = int(real.batch_size.numel()) * int(real.horizon)
         collector = make_collector(cfg, real, policy, frames_per_batch, frames_per_batch)
         trainer = stock_trainer(cfg, collector, policy, _NoStepper(), frames_per_batch, run_dir)

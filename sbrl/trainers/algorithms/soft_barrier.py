@@ -140,10 +140,16 @@ class SoftBarrierRun(TrainingRun):
                 {k: (finite(v) if isinstance(v, float) else v) for k, v in data_only.as_dict().items()},
                 real_env_steps=int(bound_cfg.heldout_episodes) * int(self.real_env.horizon),  # reported, like the final evaluation
             )
-        if bound_cfg.grid_per_side and self.real_env.system.state_dim == 2:
+        if bound_cfg.grid_per_side and self.real_env.system.state_dim != 2:
+            out["grid_check"] = {"null": f"the grid check covers 2-D state spaces only; this one has {self.real_env.system.state_dim} dimensions"}
+        elif bound_cfg.grid_per_side:
             eta, lam_u = (out["data_only_bound"]["eta"], out["data_only_bound"]["lam_u"]) if "data_only_bound" in out else (None, None)
-            check = grid_check(self.model_env, self.policy, self.barrier, bound_cfg.grid_per_side, expectation, eta=eta, lam_u=lam_u)
-            out["grid_check"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in check.as_dict().items()}
+            try:
+                check = grid_check(self.model_env, self.policy, self.barrier, bound_cfg.grid_per_side, expectation, eta=eta, lam_u=lam_u)
+            except ValueError as error:  # a set the grid cannot cover: the reason, not a lost run
+                out["grid_check"] = {"null": str(error)}
+            else:
+                out["grid_check"] = {k: (finite(v) if isinstance(v, float) else v) for k, v in check.as_dict().items()}
         if bound_cfg.grid_barrier_spacing and self.real_env.system.state_dim == 2:
             try:
                 synthesised, self.grid_barrier = grid_lower_bound(
@@ -263,6 +269,13 @@ class SoftBarrierAlgorithm:
             raise ValueError(f"algo.bound.state_space_share={algo.bound.state_space_share!r} is invalid: expected a number in [0, 1].")
 
     @staticmethod
+    def make_policy(cfg: DictConfig, real) -> DeterministicPolicy:
+        """The run's policy network for the env ``real``, its weights freshly initialised (a run's are in its ``policy.pt``)."""
+        net = cfg.algo.networks
+        features = make_input_features(net.policy_features, real.system)
+        return DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth, features=features)
+
+    @staticmethod
     def build(cfg: DictConfig, run_dir: Path, done_frames: int, extra) -> SoftBarrierRun:
         net, algo = cfg.algo.networks, cfg.algo
         torch.manual_seed(derived_seed(cfg.seed, SeedStream.NETWORKS))  # the networks' initial weights
@@ -306,8 +319,7 @@ class SoftBarrierAlgorithm:
                 project=system.project if net.model_kinematics else None,
             )
             model_loss = SDEModelLoss(sde, dt=model_env.dt, beta=algo.loop.model_nll_beta, project=model_env.project if net.model_project_likelihood else None)
-        features = make_input_features(net.policy_features, system)
-        policy = DeterministicPolicy.from_env(real, hidden=net.policy_hidden, depth=net.policy_depth, features=features).to(device)
+        policy = SoftBarrierAlgorithm.make_policy(cfg, real).to(device)
         if net.policy_init is not None:
             load_policy_init(policy, net.policy_init)
         barrier = SoftBarrier.from_spec(
