@@ -35,6 +35,8 @@ selection:
 # ---- final measurement, on fresh evaluation seeds after the selection ----
 final:
   episodes: 500             # N_eval of the paper's Table 1
+  threads: null             # torch threads of the final measurement (null: torch's default, every core; set 1 when
+                            # a launcher runs several jobs on the same cores)
 
 # ---- checkpoints ----
 checkpoint:

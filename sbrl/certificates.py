@@ -138,11 +138,11 @@ class DataOnlyBound:
 @torch.no_grad()
 def data_only_bound(
     model_env, policy, barrier, heldout_runs: TensorDictBase, episodes: int = 200, seed: int = 0,
-    expectation: GaussianExpectation | None = None, confidence: float = 0.95,
+    expectation: GaussianExpectation | None = None, confidence: float = 0.95, samples: int = 8192,
 ) -> DataOnlyBound:
     """``1 - (eta + T (c + eps)) / lam_u - unseen``: the c-martingale bound of ``barrier`` carried to the real system by ``eps``.
 
-    ``eta`` (max B on 8192 S0 samples), ``lam_u`` (min B on 8192 Su samples) and ``c`` (the largest
+    ``eta`` (max B on ``samples`` S0 samples), ``lam_u`` (min B on ``samples`` Su samples) and ``c`` (the largest
     increase of E[B] outside Su at the states of ``episodes`` imagined rollouts of ``policy``, at
     least 0) come from the model; ``eps`` from :func:`model_error_term` on ``heldout_runs``: real
     trajectories ``(episodes, T)`` of the same policy that the model was not fitted on (for example
@@ -155,7 +155,8 @@ def data_only_bound(
         raise ValueError(f"heldout_runs must be real trajectories of shape (episodes, T), got batch shape {tuple(heldout_runs.shape)}.")
     expectation = expectation or GaussianExpectation()
     # a copy of the model env with its own generator, so the imagined states depend on the seed only
-    lam_u, eta, c, _, _, unseen = sampled_conditions(barrier, model_env.with_safety_spec(model_env.safety_spec, seed=seed), policy, episodes, seed, expectation)
+    lam_u, eta, c, _, _, unseen = sampled_conditions(barrier, model_env.with_safety_spec(model_env.safety_spec, seed=seed), policy, episodes,
+                                                     seed, expectation, samples=samples)
     error = model_error_term(barrier, model_env, heldout_runs, expectation, confidence, mask=alive_mask(heldout_runs))
     horizon = int(model_env.horizon)
     bound = c_martingale_bound(eta, c + error.epsilon, horizon, lam_u, unseen)
@@ -306,6 +307,7 @@ def grid_lower_bound(
     safe_rate: float | None = None, supermartingale_tolerance: float = 1e-3, iterations: int | None = None,
     stencil: tuple[int, int] = (5, 5), step_cost: float = 0.0, spacing: float = 0.05, fine_spacing: float = 0.005,
     margin: float = 0.2, su_margin: float = 0.5, max_nodes: int = 600_000, progress: bool = False, return_barrier: bool = False,
+    samples: int = 8192,
 ) -> PracticalBound | tuple[PracticalBound, GridBarrier]:
     """The bounds of a barrier synthesised by value iteration on a grid (2-D state spaces), in place of a retrained network.
 
@@ -370,7 +372,8 @@ def grid_lower_bound(
     barrier = GridBarrier.from_value_iteration(enlarged, policy, axes, iterations=iterations, expectation=expectation,
                                                stencil=stencil, step_cost=step_cost, progress=progress)
     bound = barrier_bounds(barrier, enlarged, policy, delta, episodes=episodes, seed=seed, expectation=expectation, safe_rate=safe_rate,
-                           supermartingale_tolerance=supermartingale_tolerance, headline="c_martingale", synthesis=barrier.synthesis)
+                           supermartingale_tolerance=supermartingale_tolerance, headline="c_martingale", synthesis=barrier.synthesis,
+                           samples=samples)
     return (bound, barrier) if return_barrier else bound
 
 

@@ -208,8 +208,9 @@ class BoundConfig:
     retraining takes ``steps`` of ``batch_size`` states (a share ``state_space_share`` from S, the
     rest imagined; its learning rate annealed with ``lr_schedule=cosine``, or ``constant``), pinned
     to 1 on the enlarged Su with ``pin_unsafe`` (lam_u = 1), with the
-    :class:`~sbrl.objectives.BarrierLoss` settings of ``algo.barrier`` updated by ``loss``; the
-    maximum is taken over ``episodes`` imagined rollouts.
+    :class:`~sbrl.objectives.BarrierLoss` settings of ``algo.barrier`` updated by ``loss``; eta and
+    lam_u are taken over ``samples`` S0 and Su states, c and the maximum over ``episodes`` imagined
+    rollouts (together they set the ``unseen`` allowance the sound bounds subtract).
 
     Beside it, on the trained barrier and the plain Su: the data-only bound
     (:func:`~sbrl.certificates.data_only_bound`) from ``heldout_episodes`` fresh real runs of the
@@ -227,7 +228,8 @@ class BoundConfig:
     model_batch_size: int = 512
     model_lr: float = 3.0e-4
     steps: int = 1000
-    episodes: int = 200
+    episodes: int = 2000
+    samples: int = 131072
     batch_size: int = 1024
     state_space_share: float = 0.25
     pin_unsafe: bool = True

@@ -215,7 +215,7 @@ class PracticalBound:
 
 
 class SampledConditions(NamedTuple):
-    """The barrier's conditions at sampled states (:func:`sampled_conditions`), the imagined states and the generator after the S0 / Su draws.
+    """The barrier's conditions at sampled states (:func:`sampled_conditions`), the largest B over the imagined states and the generator after the S0 / Su draws.
 
     ``unseen`` is what the samples cannot see, at the given confidence: the probability that a fresh
     run visits a state whose increase exceeds ``c`` (``c`` is the largest over ``episodes`` runs),
@@ -226,9 +226,13 @@ class SampledConditions(NamedTuple):
     lam_u: float
     eta: float
     c: float
-    states: torch.Tensor
+    max_imagined: float
     generator: torch.Generator
     unseen: float
+
+
+#: states per batch of the sampled conditions' imagined runs: bounds their memory, whatever ``episodes`` is
+CONDITION_CHUNK_STATES = 32768
 
 
 @torch.no_grad()
@@ -237,21 +241,27 @@ def sampled_conditions(barrier, model_env, policy, episodes: int, seed: int, exp
     """``lam_u`` (min B on ``samples`` Su samples), ``eta`` (max B on ``samples`` S0 samples) and ``c``.
 
     ``c`` is the largest increase of E[B] outside Su (at least 0) under ``model_env``'s step, at the
-    states of ``episodes`` imagined rollouts of ``policy`` drawn with ``model_env``'s own generator;
-    the S0 / Su samples come from a generator seeded with ``seed``, returned for further draws, and
-    ``unseen`` is the allowance of :class:`SampledConditions` at ``confidence``. The
-    bounds of :func:`practical_lower_bound` and :func:`sbrl.certificates.data_only_bound` read
-    these numbers.
+    states of ``episodes`` imagined rollouts of ``policy`` drawn with ``model_env``'s own generator,
+    in batches of about :data:`CONDITION_CHUNK_STATES` states (so many runs fit in memory; the
+    batches draw in turn from the generator); ``max_imagined`` is the largest B over those states.
+    The S0 / Su samples come from a generator seeded with ``seed``, returned for further draws, and
+    ``unseen`` is the allowance of :class:`SampledConditions` at ``confidence``. The bounds of
+    :func:`practical_lower_bound` and :func:`sbrl.certificates.data_only_bound` read these numbers.
     """
+    episodes, samples = check_positive_int("episodes", episodes), check_positive_int("samples", samples)
     spec = model_env.safety_spec
     generator = torch.Generator(device=model_env.device).manual_seed(seed)
     lam_u = float(barrier.value(spec.sample_unsafe(samples, generator)).min())
     eta = float(barrier.value(spec.sample_initial(samples, generator)).max())
-    states = imagined_states(model_env, policy, episodes)
-    increase, _, outside = supermartingale_increase(barrier.value, model_env, policy, states, expectation)
-    c = max(float(masked_max(increase.squeeze(-1), outside)), 0.0)
+    per_batch = max(1, CONDITION_CHUNK_STATES // (int(model_env.horizon) + 1))
+    c, max_imagined = 0.0, 0.0
+    for done in range(0, episodes, per_batch):
+        states = imagined_states(model_env, policy, min(per_batch, episodes - done))
+        increase, _, outside = supermartingale_increase(barrier.value, model_env, policy, states, expectation)
+        c = max(c, float(masked_max(increase.squeeze(-1), outside)))
+        max_imagined = max(max_imagined, float(barrier.value(states).max()))
     unseen = unseen_probability(episodes, confidence) + unseen_probability(samples, confidence)
-    return SampledConditions(lam_u, eta, c, states, generator, unseen)
+    return SampledConditions(lam_u, eta, c, max_imagined, generator, unseen)
 
 
 def enlarged_by_delta(env: SafeControlEnv, model_env, policy, seed: int = 0):
@@ -277,6 +287,7 @@ def practical_lower_bound(
     progress: bool = False,
     supermartingale_tolerance: float = 1e-3,
     lr_schedule: str = "cosine",
+    samples: int = 8192,
 ) -> PracticalBound:
     """The paper's practical safety lower bound, with Ville's and the c-martingale bound beside it.
 
@@ -294,7 +305,8 @@ def practical_lower_bound(
     the copy can collapse to B = 1 everywhere, a vacuous bound). ``state_space_share`` is the share
     of the retraining states drawn from S (the rest are imagined); ``lr_schedule`` that of the
     retraining (:func:`~sbrl.trainers.barrier_phase.fit_barrier`: ``"cosine"`` anneals it, so the
-    barrier that is measured has settled).
+    barrier that is measured has settled). ``samples`` S0 and Su states give eta and lam_u; with
+    ``episodes`` they set the ``unseen`` allowance (:class:`SampledConditions`).
 
     No number without its condition: Ville's bound ``1 - eta / lam_u`` is reported only where the
     measured ``c T`` is at most ``supermartingale_tolerance`` (else ``None``, with the reason in
@@ -312,12 +324,12 @@ def practical_lower_bound(
     sampler = visited_state_sampler(enlarged, policy, batch_size, state_space_share=state_space_share)
     fit_barrier(loss, sampler, steps, lr=lr, progress=progress, lr_schedule=lr_schedule)
     return barrier_bounds(retrained, enlarged, policy, delta, episodes=episodes, seed=seed, expectation=loss.expectation,
-                          safe_rate=safe_rate, supermartingale_tolerance=supermartingale_tolerance)
+                          safe_rate=safe_rate, supermartingale_tolerance=supermartingale_tolerance, samples=samples)
 
 
 def barrier_bounds(
     barrier, model_env, policy, delta, episodes: int = 200, seed: int = 0, expectation=None, safe_rate: float | None = None,
-    supermartingale_tolerance: float = 1e-3, headline: str = "c_martingale", synthesis: dict | None = None,
+    supermartingale_tolerance: float = 1e-3, headline: str = "c_martingale", synthesis: dict | None = None, samples: int = 8192,
 ) -> PracticalBound:
     """The bounds of a given barrier under ``model_env`` (Su already enlarged by ``delta``): what :func:`practical_lower_bound` reports after its retraining.
 
@@ -332,10 +344,10 @@ def barrier_bounds(
         raise ValueError(f"headline={headline!r} is not a bound; choose one of {sorted(BOUND_ASSUMPTIONS)}.")
     expectation = expectation or GaussianExpectation()
     spec = model_env.safety_spec
-    sampled = sampled_conditions(barrier, model_env, policy, episodes, seed, expectation)
+    sampled = sampled_conditions(barrier, model_env, policy, episodes, seed, expectation, samples=samples)
     lam_u, eta, c, unseen = sampled.lam_u, sampled.eta, sampled.c, sampled.unseen
+    max_imagined = sampled.max_imagined
     with torch.no_grad():
-        max_imagined = float(barrier.value(sampled.states).max())
         s0_meets_unsafe = bool(spec.is_unsafe(spec.sample_initial(8192, sampled.generator)).any())
     horizon = int(model_env.horizon)
     conditions = {}

@@ -81,9 +81,10 @@ def check_train_config(cfg: DictConfig) -> None:
             )
     if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool) or cfg.seed < 0:
         raise ValueError(f"seed={cfg.seed!r} is invalid: expected an integer >= 0.")
-    threads = cfg.get("threads")
-    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
-        raise ValueError(f"threads={threads!r} is invalid: expected an integer >= 1, or null for torch's default.")
+    for key in ("threads", "final.threads"):
+        threads = OmegaConf.select(cfg, key)
+        if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+            raise ValueError(f"{key}={threads!r} is invalid: expected an integer >= 1, or null for torch's default.")
     try:
         torch.device(cfg.device)
     except (RuntimeError, TypeError) as err:
@@ -279,13 +280,14 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
     previous_threads = torch.get_num_threads()
     if cfg.get("threads") is not None:
         torch.set_num_threads(cfg.threads)
+    final_threads = OmegaConf.select(cfg, "final.threads") or previous_threads
     try:
-        return _train_and_report(cfg, Path(run_dir))
+        return _train_and_report(cfg, Path(run_dir), final_threads)
     finally:
         torch.set_num_threads(previous_threads)
 
 
-def _train_and_report(cfg: DictConfig, run_dir: Path) -> dict:
+def _train_and_report(cfg: DictConfig, run_dir: Path, final_threads: int) -> dict:
     run, state = build_run(cfg, run_dir)
     if state is not None:
         print(f"resuming from {run_dir / cfg.checkpoint.file} at {run.trainer.collected_frames} of {run.total_frames} real steps")
@@ -299,6 +301,7 @@ def _train_and_report(cfg: DictConfig, run_dir: Path) -> dict:
     finally:
         close_progress_bar(run.trainer)
     run.clock_total = run.checkpoint.extra()["train_seconds"]
+    torch.set_num_threads(final_threads)  # the final measurement's batches are large: every core pays off there
     metrics = final_report(cfg, run, run_dir)
     summary = f"{format_summary(metrics)}\nsaved {run_dir / 'metrics.json'} and {run_dir / POLICY_FILE}"
     print(summary)

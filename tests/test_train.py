@@ -244,12 +244,14 @@ def test_threads_hold_while_the_run_trains_and_are_given_back_after(tmp_path, mo
     import sbrl.train
 
     seen = []
-    monkeypatch.setattr(sbrl.train, "_train_and_report", lambda cfg, run_dir: seen.append(torch.get_num_threads()) or {})
+    monkeypatch.setattr(sbrl.train, "_train_and_report", lambda cfg, run_dir, final: seen.append((torch.get_num_threads(), final)) or {})
     before = torch.get_num_threads()
     torch.set_num_threads(3 - threads)       # the other count, so that the run's own setting shows
     try:
         run_training(train_config(f"threads={threads}"), tmp_path)
-        assert seen == [threads] and torch.get_num_threads() == 3 - threads
+        run_training(train_config(f"threads={threads}", "final.threads=1"), tmp_path)
+        # training on the run's threads; the final measurement on torch's default (every core) unless final.threads says
+        assert seen == [(threads, 3 - threads), (threads, 1)] and torch.get_num_threads() == 3 - threads
     finally:
         torch.set_num_threads(before)
 

@@ -115,7 +115,7 @@ class SoftBarrierRun(TrainingRun):
             self.real_env, self.model_env, self.policy, self.barrier, steps=bound_cfg.steps, episodes=bound_cfg.episodes,
             batch_size=bound_cfg.batch_size, seed=derived_seed(cfg.seed, SeedStream.BOUND), safe_rate=evaluation.safe_rate,
             loss_kwargs=dict(self.barrier_loss_kwargs, **bound_cfg.loss), pin_unsafe=bound_cfg.pin_unsafe,
-            state_space_share=bound_cfg.state_space_share, lr_schedule=bound_cfg.lr_schedule,
+            state_space_share=bound_cfg.state_space_share, lr_schedule=bound_cfg.lr_schedule, samples=bound_cfg.samples,
         )
         certificates = self.certificates(cfg, bound)
         history = log_history(self.trainer)
@@ -135,7 +135,7 @@ class SoftBarrierRun(TrainingRun):
         if bound_cfg.heldout_episodes:
             runs = rollout_policy(self.real_env, self.policy, bound_cfg.heldout_episodes, derived_seed(cfg.seed, SeedStream.HELDOUT_RUNS))
             data_only = data_only_bound(self.model_env, self.policy, self.barrier, runs, episodes=bound_cfg.episodes,
-                                        seed=derived_seed(cfg.seed, SeedStream.BOUND), expectation=expectation)
+                                        seed=derived_seed(cfg.seed, SeedStream.BOUND), expectation=expectation, samples=bound_cfg.samples)
             out["data_only_bound"] = dict(
                 {k: (finite(v) if isinstance(v, float) else v) for k, v in data_only.as_dict().items()},
                 real_env_steps=int(bound_cfg.heldout_episodes) * int(self.real_env.horizon),  # reported, like the final evaluation
@@ -156,7 +156,7 @@ class SoftBarrierRun(TrainingRun):
                     self.real_env, self.model_env, self.policy, episodes=bound_cfg.episodes, seed=derived_seed(cfg.seed, SeedStream.BOUND),
                     expectation=expectation, safe_rate=bound.safe_rate, fine_spacing=bound_cfg.grid_barrier_spacing,
                     spacing=max(0.05, bound_cfg.grid_barrier_spacing),
-                    max_nodes=bound_cfg.grid_barrier_max_nodes, return_barrier=True,
+                    max_nodes=bound_cfg.grid_barrier_max_nodes, return_barrier=True, samples=bound_cfg.samples,
                 )
             except GridTooLarge as error:  # the grid's size depends on where the final policy goes: known only now
                 out["grid_barrier_bound"] = {"null": f"{error} (algo.bound.grid_barrier_spacing, algo.bound.grid_barrier_max_nodes)"}
@@ -257,7 +257,7 @@ class SoftBarrierAlgorithm:
                 f"algo.bound.loss has unknown key(s) {unknown}; it updates algo.barrier, whose keys are: "
                 f"{', '.join(k for k in OmegaConf.structured(BarrierLossConfig) if not k.startswith('_'))}."
             )
-        for path in ("algo.bound.steps", "algo.bound.episodes", "algo.bound.batch_size"):
+        for path in ("algo.bound.steps", "algo.bound.episodes", "algo.bound.samples", "algo.bound.batch_size"):
             positive_int(path, OmegaConf.select(cfg, path))
         for key, zero in (("model_steps", "no final refit"), ("heldout_episodes", "no data-only bound"), ("grid_per_side", "no grid check")):
             value = algo.bound[key]
