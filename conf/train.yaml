@@ -17,7 +17,7 @@ threads: 1                  # torch.set_num_threads for the run (null: torch's d
 progress: true              # tqdm bar of the trainer (s_e and eta in its description)
 plots: true                 # trajectories.png, barrier.png, curves.png in the run directory
 logger:                     # fields of TorchRL's CSVLoggerConfig / TensorboardLoggerConfig / WandbLoggerConfig
-  exp_name: ${env.real.name}_${algo.name}_seed${seed}   # log_dir is set to <run dir>/logs
+  exp_name: ${oc.select:env.real.name,unknown}_${algo.name}_seed${seed}   # log_dir is set to <run dir>/logs
 
 # ---- evaluation during training (monitoring; it selects the reported policy with selection.rule=best) ----
 evaluation:
@@ -45,9 +45,9 @@ checkpoint:
 
 hydra:
   run:
-    dir: outputs/train/${env.real.name}/${algo.name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/train/${oc.select:env.real.name,unknown}/${algo.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${env.real.name}_${algo.name}_seed${seed}
+    subdir: ${hydra.job.num}_${oc.select:env.real.name,unknown}_${algo.name}_seed${seed}
   job:
     chdir: false

@@ -461,3 +461,12 @@ def test_the_env_files_override_example_composes_and_reaches_the_system(name):
     default = instantiate(cfg.env.real, overrides={}).system.noise_std.tolist()
     assert key.endswith("noise") and float(value) not in default
     assert any(abs(v - float(value)) < 1e-6 for v in noise), (override, noise)
+
+
+def test_one_of_torchrls_own_env_configs_is_refused_with_the_choices():
+    from sbrl.train import check_train_config
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        cfg = compose("train", overrides=["env=gym"])
+    with pytest.raises(ValueError, match=r"is not an sbrl-train env config .* choose one of sde2d, cartpole, rocket, quadrotor"):
+        check_train_config(cfg)

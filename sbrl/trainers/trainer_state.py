@@ -60,3 +60,20 @@ def close_progress_bar(trainer) -> None:
     """Close the trainer's tqdm bar if it opened one (``Trainer.train`` leaves it open when a hook raises)."""
     if getattr(trainer, "_pbar", None) is not None:
         trainer._pbar.close()
+
+
+def resume_progress_bar(trainer) -> None:
+    """Start the trainer's tqdm bar at the frames already collected (a resumed run's), as a ``"setup"`` op.
+
+    ``Trainer.train`` opens its bar at 0 whatever ``collected_frames`` a checkpoint restored.
+
+    Example:
+        >>> from types import SimpleNamespace
+        >>> from tqdm import tqdm
+        >>> trainer = SimpleNamespace(_pbar=tqdm(total=100, disable=True), collected_frames=40)
+        >>> resume_progress_bar(trainer); trainer._pbar.n
+        40
+    """
+    bar = getattr(trainer, "_pbar", None)
+    if bar is not None and trainer.collected_frames > bar.n:
+        bar.update(trainer.collected_frames - bar.n)

@@ -34,7 +34,7 @@ from sbrl.trainers.accounting import PhaseClock, TrainingSafetyHook
 from sbrl.trainers.checkpointing import CheckpointHook
 from sbrl.trainers.common import SeedStream, derived_seed
 from sbrl.trainers.selection import PolicySelection
-from sbrl.trainers.trainer_state import log_history
+from sbrl.trainers.trainer_state import log_history, resume_progress_bar
 
 
 def positive_int(path: str, value) -> None:
@@ -143,12 +143,14 @@ def make_collector(cfg: DictConfig, real_env, policy, frames_per_batch: int, tot
 
 
 def stock_trainer(cfg: DictConfig, collector, loss, stepper, total_frames: int, run_dir: Path) -> Trainer:
-    """TorchRL's ``Trainer``: one optimisation step (the stepper's) per collected batch, every value logged."""
-    return Trainer(
+    """TorchRL's ``Trainer``: one optimisation step (the stepper's) per collected batch, every value logged; its bar resumes where a checkpoint left off."""
+    trainer = Trainer(
         collector=collector, total_frames=total_frames, frame_skip=1, optim_steps_per_batch=1,
         loss_module=loss, optimization_stepper=stepper, logger=make_logger(cfg, run_dir),
         progress_bar=cfg.progress, log_interval=0, save_trainer_file=None,
     )
+    trainer.register_op("setup", resume_progress_bar, trainer=trainer)
+    return trainer
 
 
 @dataclass
