@@ -37,7 +37,7 @@ def train(name: str, seed: int, out: Path, overrides: list[str]) -> tuple[dict, 
            f"env.iterations={iterations}", f"env.real.batch_size={batch}", f"seed={seed}", f"hydra.run.dir={run_dir}",
            "progress=false", *overrides]
     started = time.perf_counter()
-    if not (run_dir / "metrics.json").exists():
+    if not (run_dir / "metrics.json").exists() or "incomplete" in json.loads((run_dir / "metrics.json").read_text()):
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(HERE), os.environ.get("PYTHONPATH")) if p))
         done = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if done.returncode != 0:

@@ -24,7 +24,7 @@ import torch
 
 def run(system: str, seed: int, algo: str, out: Path, overrides: list[str], timeout: float | None = None) -> Path | None:
     run_dir = out / system / algo / f"seed{seed}"
-    if not (run_dir / "metrics.json").exists():
+    if not (run_dir / "metrics.json").exists() or "incomplete" in json.loads((run_dir / "metrics.json").read_text()):
         cmd = [sys.executable, "-m", "sbrl.train", f"env={system}", f"algo={algo}", f"seed={seed}", f"hydra.run.dir={run_dir}",
                "progress=false", *overrides]
         print("$", " ".join(cmd[1:]), flush=True)

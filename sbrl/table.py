@@ -90,7 +90,9 @@ def find_metrics(directories) -> list[dict]:
                 continue
             seen.add(path.resolve())
             data = json.loads(path.read_text())
-            if {"system", "algo", "safe_rate"} <= set(data):
+            if "incomplete" in data:
+                print(f"sbrl-table: {path} is left out: {data['incomplete']} (rerun the run in its directory)", file=sys.stderr)
+            elif {"system", "algo", "safe_rate"} <= set(data):
                 data["_path"] = str(path)
                 found.append(data)
     if not found:

@@ -190,7 +190,8 @@ def final_report(cfg: DictConfig, run: TrainingRun, run_dir: Path) -> dict:
     states = torch.cat((real.get("observation")[:, :1], real.get(("next", "observation"))), 1).cpu()
     unsafe = real.get(("next", "cost")).squeeze(-1).amax(-1).cpu() > 0
     metrics.update(run.real_env.system.task_metrics(states))
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))  # s_e and J are safe before the bounds run
+    # s_e and J are kept before the bounds run; "incomplete" marks the file until the final write
+    (run_dir / "metrics.json").write_text(json.dumps(dict(metrics, incomplete="the final measurement did not finish"), indent=2))
     errors = {}
     try:
         metrics.update(run.final_measurement(cfg, evaluation))

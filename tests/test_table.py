@@ -103,3 +103,25 @@ def test_the_per_seed_table_lists_every_seed_in_order_and_the_budgets_of_the_bas
     out = capsys.readouterr().out
     assert "| sde2d | soft_barrier | 0, 1 | 100.0 / 50.0% | -70.0 / -71.0 |  | 3 / 4 of 10 | 100 |" in out
     assert "| sde2d | ppo | 0 | 0.0% | -70.0 |  | 3 of 10 | 100 | 100.0 | -90.0 | 20.0 | 1 |" in out
+
+
+def test_a_run_whose_final_measurement_did_not_finish_is_left_out_with_a_warning(tmp_path, capsys):
+    write_run(tmp_path / "done", seed=0)
+    write_run(tmp_path / "cut", seed=1, safe_rate=0.0)
+    cut = json.loads((tmp_path / "cut" / "metrics.json").read_text())
+    (tmp_path / "cut" / "metrics.json").write_text(json.dumps(dict(cut, incomplete="the final measurement did not finish")))
+    assert table_main([str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    assert "1 seed," in captured.out and "| s_e | soft_barrier | 100.0% (0.0) |" in captured.out
+    assert "cut/metrics.json is left out: the final measurement did not finish" in captured.err
+
+
+def test_an_env_factory_of_your_own_gets_its_own_column(tmp_path, capsys):
+    write_run(tmp_path / "genuine", seed=0)
+    write_run(tmp_path / "borrowed", seed=0, safe_rate=0.5)
+    borrowed = json.loads((tmp_path / "borrowed" / "metrics.json").read_text())
+    borrowed["config"]["env"]["real"]["_target_"] = "mine.make_env"
+    (tmp_path / "borrowed" / "metrics.json").write_text(json.dumps(borrowed))
+    assert table_main([str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| metric | method | sde2d | sde2d{mine.make_env} |" in out and "| s_e | soft_barrier | 100.0% (0.0) | 50.0% (0.0) |" in out
