@@ -61,10 +61,10 @@ def check_train_config(cfg: DictConfig) -> None:
         ...
         ValueError: env.real.name='pendulum' is unknown; choose one of sde2d, cartpole, rocket, quadrotor (env=<name>), or give a system of your own in env.real.system (README: Your own system).
     """
-    if OmegaConf.select(cfg, "env.real.name") is None or OmegaConf.select(cfg, "env.iterations") is None:
+    if OmegaConf.select(cfg, "env.real.name") is None:
         raise ValueError(
-            f"env={OmegaConf.select(cfg, 'env._target_', default='this config')} is not an sbrl-train env config (it needs "
-            f"env.real.name and env.iterations): choose one of {', '.join(SYSTEMS)} (env=<name>), or write one for a system of "
+            f"env={OmegaConf.select(cfg, 'env._target_', default='this config')} is not an sbrl-train env config (it has no "
+            f"env.real.name): choose one of {', '.join(SYSTEMS)} (env=<name>), or write one for a system of "
             "your own (README: Your own system). TorchRL's own env configs in the same group do not train here."
         )
     name, system, factory = cfg.env.real.name, cfg.env.real.get("system"), cfg.env.real.get("_target_", MAKE_ENV)

@@ -468,5 +468,5 @@ def test_one_of_torchrls_own_env_configs_is_refused_with_the_choices():
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
         cfg = compose("train", overrides=["env=gym"])
-    with pytest.raises(ValueError, match=r"is not an sbrl-train env config .* choose one of sde2d, cartpole, rocket, quadrotor"):
+    with pytest.raises(ValueError, match=r"is not an sbrl-train env config \(it has no env.real.name\): choose one of sde2d, cartpole, rocket, quadrotor"):
         check_train_config(cfg)

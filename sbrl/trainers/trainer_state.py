@@ -68,9 +68,10 @@ def resume_progress_bar(trainer) -> None:
     ``Trainer.train`` opens its bar at 0 whatever ``collected_frames`` a checkpoint restored.
 
     Example:
+        >>> import io
         >>> from types import SimpleNamespace
         >>> from tqdm import tqdm
-        >>> trainer = SimpleNamespace(_pbar=tqdm(total=100, disable=True), collected_frames=40)
+        >>> trainer = SimpleNamespace(_pbar=tqdm(total=100, file=io.StringIO()), collected_frames=40)
         >>> resume_progress_bar(trainer); trainer._pbar.n
         40
     """
