@@ -98,6 +98,9 @@ def resolve_system(system, overrides: dict | None = None) -> ControlSystem:
     return system_class(system)(**dict(overrides or {}))
 
 
+MAKE_ENV = f"{make_env.__module__}.{make_env.__qualname__}"  # env.real's own factory; any other _target_ builds a user's env
+
+
 @dataclass
 class SafeControlEnvConfig(EnvConfig):
     """A batched sbrl system: ``name``, copies, device, seed, noise switch, overrides, and ``system`` for one of your own.
@@ -114,7 +117,7 @@ class SafeControlEnvConfig(EnvConfig):
     process_noise: bool = True
     overrides: dict = field(default_factory=dict)
     system: Any = None
-    _target_: str = "sbrl.configs.make_env"
+    _target_: str = MAKE_ENV
 
 
 def signature_config(target, name: str, exclude: tuple[str, ...] = (), base=LossConfig, partial: bool = True) -> type:

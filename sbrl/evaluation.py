@@ -182,7 +182,8 @@ class PracticalBound:
     ``ville`` is ``None`` where its condition fails (``conditions["ville"]`` says why);
     ``vacuous[name]`` is the reason a bound carries no information (S0 meets the enlarged Su, max B
     reaches lam_u, the bound is 0), else ``None``; ``headline`` names the bound to report first (the
-    c-martingale bound: sound under its stated assumptions, unlike the practical one), ``assumptions`` what each one assumes and ``synthesis`` how the barrier was made where it was
+    c-martingale bound: sound under its stated assumptions, unlike the practical one),
+    ``assumptions`` what each one assumes and ``synthesis`` how the barrier was made where it was
     not retrained (:func:`~sbrl.certificates.grid_lower_bound`).
     """
 

@@ -44,10 +44,12 @@ def load_env(run_dir, batch_size=None, seed: int | None = None, device: str | No
 
     A system of your own must be importable as it was for the run (its module on ``PYTHONPATH``).
     """
-    cfg = run_config(run_dir)
+    return _real_env(run_config(run_dir), batch_size, seed, device)
+
+
+def _real_env(cfg: DictConfig, batch_size=None, seed: int | None = None, device: str | None = None):
     node = {"batch_size": batch_size, "seed": seed, **({"device": device} if device is not None else {})}
-    cfg.env.real = OmegaConf.merge(cfg.env.real, node)
-    return make_real_env(cfg)
+    return make_real_env(OmegaConf.merge(cfg, {"env": {"real": node}}))
 
 
 def load_policy(run_dir, device: str | None = None):
@@ -61,7 +63,7 @@ def load_policy(run_dir, device: str | None = None):
     path = Path(run_dir) / POLICY_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{str(path)!r} does not exist; runs of sbrl before policy.pt keep the policy only in checkpoint.pt.")
-    env = load_env(run_dir, device=device)
+    env = _real_env(cfg, device=device)
     policy = ALGORITHMS[cfg.algo.name].make_policy(cfg, env).to(env.device)
     state = load_checkpoint(path)["policy"]
     policy.load_state_dict({k: v.to(env.device) if isinstance(v, torch.Tensor) else v for k, v in state.items()})

@@ -27,6 +27,7 @@ from collections import defaultdict
 from pathlib import Path
 
 SYSTEM_ORDER = ("sde2d", "cartpole", "rocket", "quadrotor")
+MAKE_ENV = "sbrl.configs.make_env"  # sbrl.configs.MAKE_ENV, spelt out so that reading metrics files needs no torch
 ALGO_ORDER = ("soft_barrier", "soft_barrier[ensemble of 5]", "soft_barrier[known model]", "ppo_lag", "ppo_lag[cost <= 0]", "focops", "ppo", "reference")
 METRICS = (
     ("s_e", "safe_rate", 100.0, "%"), ("bound (c-martingale)", "headline", 100.0, "%"),
@@ -123,8 +124,8 @@ def system_label(run: dict) -> str:
     system = real.get("system")
     if system is not None:
         parts.insert(0, system.get("_target_", str(system)) if isinstance(system, dict) else str(system))
-    factory = real.get("_target_", "sbrl.configs.make_env")
-    if factory != "sbrl.configs.make_env":  # an env built by a factory of the user's: never a built-in system
+    factory = real.get("_target_", MAKE_ENV)
+    if factory != MAKE_ENV:  # an env built by a factory of the user's: never a built-in system
         parts.insert(0, factory)
     return run["system"] + ("{" + ",".join(parts) + "}" if parts else "")
 

@@ -32,7 +32,7 @@ import hydra.core.hydra_config
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sbrl.configs import register_configs, system_class
+from sbrl.configs import MAKE_ENV, register_configs, system_class
 from sbrl.envs.registry import SYSTEMS
 from sbrl.evaluation import rollout_policy, summarize_rollout
 from sbrl.trainers.algorithms import ALGORITHMS, TrainingRun
@@ -43,7 +43,6 @@ from sbrl.trainers.selection import SELECTION_RULES
 from sbrl.trainers.trainer_state import close_progress_bar, load_trainer_state
 
 CONFIG_DIR = Path(__file__).resolve().parent / "conf"
-MAKE_ENV = "sbrl.configs.make_env"  # env.real's own factory; any other _target_ builds a user's env
 POLICY_FILE = "policy.pt"  # the selected policy's and the loop barrier's state_dicts (sbrl.runs.load_policy)
 
 register_configs()

@@ -125,3 +125,10 @@ def test_an_env_factory_of_your_own_gets_its_own_column(tmp_path, capsys):
     assert table_main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| metric | method | sde2d | sde2d{mine.make_env} |" in out and "| s_e | soft_barrier | 100.0% (0.0) | 50.0% (0.0) |" in out
+
+
+def test_the_table_names_env_reals_own_factory_as_the_configs_do():
+    from sbrl.configs import MAKE_ENV, SafeControlEnvConfig
+    from sbrl.table import MAKE_ENV as TABLE_MAKE_ENV
+
+    assert TABLE_MAKE_ENV == MAKE_ENV == SafeControlEnvConfig._target_

@@ -47,6 +47,9 @@ class ControlSystem(nn.Module):
     """
 
     name: str = "system"
+    #: the state coordinates that are angles: the physics is 2 pi-periodic in them (a learned model
+    #: can read their sin and cos, :class:`~sbrl.modules.NeuralSDE`'s ``angles``); none by default
+    angle_coordinates: tuple[int, ...] = ()
 
     def __init_subclass__(cls, **kwargs):
         """Every subclass's construction ends by checking its ``dynamics`` once (:meth:`_check_dynamics`)."""
@@ -67,9 +70,6 @@ class ControlSystem(nn.Module):
                 self._check_dynamics()
 
         cls.__init__ = checked_init
-    #: the state coordinates that are angles: the physics is 2 pi-periodic in them (a learned model
-    #: can read their sin and cos, :class:`~sbrl.modules.NeuralSDE`'s ``angles``); none by default
-    angle_coordinates: tuple[int, ...] = ()
 
     def __init__(
         self,
